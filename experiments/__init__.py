@@ -1,0 +1,1 @@
+"""Command-line experiments: sweep, report, bench."""

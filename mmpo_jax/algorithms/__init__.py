@@ -1,0 +1,1 @@
+"""Algorithm registry lives in mmpo_jax.algorithms.registry."""
