@@ -1,0 +1,273 @@
+"""Static configuration (shapes, loop lengths) apart from traced hyperparameters.
+
+`StaticConfig` holds Python values that fix array shapes and loop lengths; it is closed over by
+`make_train` and changing it recompiles. `Hyperparams` holds float32 scalars that are *traced*
+arguments of the train function, so one compiled program serves a whole grid of them (DESIGN.md,
+Principle 1). Never branch in Python on a `Hyperparams` field.
+
+Defaults are the thesis' (Tables A.1, A.2) for MMPO and f-PPO, OpenAI baselines' for TRPO and PPO
+(SPEC sections 5, 6). `beta=None` (MMPO without the entropy term) is encoded as `beta=+inf`: the
+entropy ramp `max(dH - beta, 0)` is then identically 0 with zero gradient, so a grid mixing MMPO
+and MMPO+Ent still compiles once.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from typing import Any
+
+import flax.struct
+import jax.numpy as jnp
+
+ALGOS = ("mmpo", "fppo", "trpo", "ppo", "ppo_kl")
+
+
+class ConfigError(ValueError):
+    """A configuration value is invalid; the message names the value and the valid choices."""
+
+
+@dataclasses.dataclass(frozen=True)
+class StaticConfig:
+    """Python values that fix shapes and loop lengths (changing one recompiles).
+
+    Attributes:
+      algo: one of `ALGOS`.
+      task: an `mmpo_jax.envs.NAMES` or `TOY_NAMES` entry.
+      num_envs: environments per run N; `steps_per_iter` must be a multiple of it.
+      steps_per_iter: transitions T collected per iteration (thesis: 2048).
+      epochs: passes M over the batch per iteration.
+      minibatch_size: K; must divide `steps_per_iter`.
+      total_steps: environment steps per run; iterations = total_steps // steps_per_iter.
+      hidden: hidden layer widths of the policy-mean and value MLPs (Table 3.1: 64, 64).
+      cg_iters, ls_steps: TRPO conjugate-gradient iterations and backtracking steps.
+      value_epochs, value_minibatch: TRPO value-function fitting (SPEC section 5).
+      normalize_obs, scale_reward: VecNormalize-style data handling (SPEC section 7).
+      mmpo_update: "sequential" (Algorithm 1: the KL step at the theta after the surrogate step)
+        or "simultaneous" (both gradients at the same theta).
+      divergence: TRPO's constraint, "kl" or "alpha" (the f-constrained variant).
+      anneal: PPO-clip's linear annealing of lr and clip range to 0 (thesis Sec. 3.4.3).
+      episode_length: override of the task's time limit (None: SPEC section 8's).
+      eval_episodes: final-score episodes per seed (SPEC section 9: 20).
+    """
+
+    algo: str = "mmpo"
+    task: str = "inverted_pendulum"
+    num_envs: int = 16
+    steps_per_iter: int = 2048
+    epochs: int = 10
+    minibatch_size: int = 64
+    total_steps: int = 1_000_000
+    hidden: tuple[int, ...] = (64, 64)
+    cg_iters: int = 10
+    ls_steps: int = 10
+    value_epochs: int = 5
+    value_minibatch: int = 64
+    normalize_obs: bool = True
+    scale_reward: bool = True
+    mmpo_update: str = "sequential"
+    divergence: str = "kl"
+    anneal: bool = True
+    episode_length: int | None = None
+    eval_episodes: int = 20
+
+    @property
+    def num_iterations(self) -> int:
+        return self.total_steps // self.steps_per_iter
+
+    @property
+    def rollout_length(self) -> int:
+        """Steps per environment per iteration, T / N."""
+        return self.steps_per_iter // self.num_envs
+
+    @property
+    def num_minibatches(self) -> int:
+        return self.steps_per_iter // self.minibatch_size
+
+    def replace(self, **changes: Any) -> "StaticConfig":
+        return dataclasses.replace(self, **changes)
+
+    def to_dict(self) -> dict[str, Any]:
+        d = dataclasses.asdict(self)
+        d["hidden"] = list(self.hidden)
+        return d
+
+
+@flax.struct.dataclass
+class Hyperparams:
+    """Traced float32 scalars (a leading axis of any size when vmapped over a grid).
+
+    eps: MMPO KL bound (Eq. 3.7). beta: MMPO+Ent entropy-change bound (+inf = off).
+    alpha: alpha-divergence parameter (f-PPO, f-TRPO). beta_f: f-PPO penalty coefficient (Eq. 4.4).
+    lr: policy learning rate (MMPO: each of the three policy Adams). lr_value: value Adam.
+    gamma, lam: discount and GAE lambda. clip: PPO clip range. delta: TRPO trust region.
+    damping: CG damping. kl_target, beta_kl: PPO adaptive-KL target and initial coefficient.
+    value_coef: PPO value-loss weight. max_grad_norm: PPO global gradient-norm clip.
+    """
+
+    eps: Any = 0.015
+    beta: Any = math.inf
+    alpha: Any = -1.0
+    beta_f: Any = 2.0
+    lr: Any = 3e-4
+    lr_value: Any = 3e-4
+    gamma: Any = 0.99
+    lam: Any = 0.95
+    clip: Any = 0.2
+    delta: Any = 0.01
+    damping: Any = 0.1
+    kl_target: Any = 0.01
+    beta_kl: Any = 1.0
+    value_coef: Any = 0.5
+    max_grad_norm: Any = 0.5
+
+    def to_dict(self) -> dict[str, float]:
+        return {f.name: float(getattr(self, f.name)) for f in dataclasses.fields(self)}
+
+    def as_arrays(self) -> "Hyperparams":
+        """All fields as float32 jnp arrays (what the train function is traced with)."""
+        return Hyperparams(**{k: jnp.asarray(v, jnp.float32) for k, v in self.to_dict().items()})
+
+
+HPARAM_NAMES = tuple(f.name for f in dataclasses.fields(Hyperparams))
+STATIC_NAMES = tuple(f.name for f in dataclasses.fields(StaticConfig))
+
+# The hyperparameters each algorithm reads (the CLI rejects the others for that algorithm).
+ALGO_HPARAMS: dict[str, tuple[str, ...]] = {
+    "mmpo": ("eps", "beta", "lr", "lr_value", "gamma", "lam"),
+    "fppo": ("alpha", "beta_f", "lr", "lr_value", "gamma", "lam"),
+    "trpo": ("delta", "alpha", "damping", "lr_value", "gamma", "lam"),
+    "ppo": ("lr", "clip", "gamma", "lam", "value_coef", "max_grad_norm"),
+    "ppo_kl": ("lr", "kl_target", "beta_kl", "gamma", "lam", "value_coef", "max_grad_norm"),
+}
+
+# Per-algorithm defaults that differ from the dataclass defaults.
+_STATIC_DEFAULTS: dict[str, dict[str, Any]] = {
+    "mmpo": dict(steps_per_iter=2048, epochs=10, minibatch_size=64),  # Table A.1
+    "fppo": dict(steps_per_iter=2048, epochs=10, minibatch_size=128),  # Table A.2
+    "trpo": dict(steps_per_iter=1024, epochs=1, minibatch_size=1024, value_epochs=5, value_minibatch=64),
+    "ppo": dict(steps_per_iter=2048, epochs=10, minibatch_size=64, anneal=True),  # 32 minibatches
+    "ppo_kl": dict(steps_per_iter=2048, epochs=10, minibatch_size=64, anneal=False),
+}
+_HPARAM_DEFAULTS: dict[str, dict[str, Any]] = {
+    "mmpo": dict(lr=3e-4, lr_value=3e-4, gamma=0.99, lam=0.95),
+    "fppo": dict(lr=3e-4, lr_value=3e-4, gamma=0.99, lam=0.95, beta_f=2.0),
+    "trpo": dict(lr_value=1e-3, gamma=0.99, lam=0.98, delta=0.01, damping=0.1),
+    "ppo": dict(lr=3e-4, gamma=0.99, lam=0.95, clip=0.2, value_coef=0.5, max_grad_norm=0.5),
+    "ppo_kl": dict(lr=3e-4, gamma=0.99, lam=0.95, kl_target=0.01, beta_kl=1.0, value_coef=0.5,
+                   max_grad_norm=0.5),
+}
+
+
+def _check_algo(algo: str) -> None:
+    if algo not in ALGOS:
+        raise ConfigError(f"unknown algo {algo!r}; valid choices: {', '.join(ALGOS)}")
+
+
+def default_static(algo: str = "mmpo", task: str = "inverted_pendulum", **overrides: Any) -> StaticConfig:
+    """The algorithm's default `StaticConfig` for `task`, with `overrides` applied and validated."""
+    _check_algo(algo)
+    unknown = sorted(set(overrides) - set(STATIC_NAMES))
+    if unknown:
+        raise ConfigError(f"unknown static key(s) {unknown}; valid: {', '.join(STATIC_NAMES)}")
+    cfg = StaticConfig(algo=algo, task=task, **{**_STATIC_DEFAULTS[algo], **overrides})
+    validate_static(cfg)
+    return cfg
+
+
+def default_hparams(algo: str = "mmpo", **overrides: Any) -> Hyperparams:
+    """The algorithm's default `Hyperparams` with `overrides` applied and validated.
+
+    `beta=None` means "no entropy term" and is stored as +inf.
+    """
+    _check_algo(algo)
+    unknown = sorted(set(overrides) - set(HPARAM_NAMES))
+    if unknown:
+        raise ConfigError(f"unknown hyperparameter(s) {unknown}; valid: {', '.join(HPARAM_NAMES)}")
+    if "beta" in overrides and overrides["beta"] is None:
+        overrides = {**overrides, "beta": math.inf}
+    hp = Hyperparams(**{**_HPARAM_DEFAULTS[algo], **overrides})
+    validate_hparams(hp)
+    return hp
+
+
+def _positive_int(cfg: StaticConfig, name: str) -> None:
+    v = getattr(cfg, name)
+    if not isinstance(v, int) or isinstance(v, bool) or v <= 0:
+        raise ConfigError(f"{name}={v!r} must be a positive integer")
+
+
+def validate_static(cfg: StaticConfig) -> None:
+    """Raise `ConfigError` naming the bad value and the valid choices."""
+    from mmpo_jax import envs  # local: envs imports brax, slow; config stays light
+
+    _check_algo(cfg.algo)
+    tasks = tuple(envs.NAMES) + tuple(envs.TOY_NAMES)
+    if cfg.task not in tasks:
+        raise ConfigError(f"unknown task {cfg.task!r}; valid choices: {', '.join(tasks)}")
+    for name in ("num_envs", "steps_per_iter", "epochs", "minibatch_size", "total_steps", "cg_iters",
+                 "ls_steps", "value_epochs", "value_minibatch", "eval_episodes"):
+        _positive_int(cfg, name)
+    if cfg.episode_length is not None:
+        _positive_int(cfg, "episode_length")
+    if not cfg.hidden or any((not isinstance(h, int)) or h <= 0 for h in cfg.hidden):
+        raise ConfigError(f"hidden={cfg.hidden!r} must be a non-empty tuple of positive integers")
+    if cfg.steps_per_iter % cfg.num_envs:
+        raise ConfigError(f"steps_per_iter={cfg.steps_per_iter} must be a multiple of num_envs={cfg.num_envs}")
+    if cfg.steps_per_iter % cfg.minibatch_size:
+        raise ConfigError(
+            f"minibatch_size={cfg.minibatch_size} does not divide steps_per_iter={cfg.steps_per_iter} "
+            f"into whole minibatches (divisors near it: {_near_divisors(cfg.steps_per_iter, cfg.minibatch_size)})")
+    if cfg.algo == "trpo" and cfg.steps_per_iter % cfg.value_minibatch:
+        raise ConfigError(f"value_minibatch={cfg.value_minibatch} does not divide steps_per_iter={cfg.steps_per_iter}")
+    if cfg.total_steps < cfg.steps_per_iter:
+        raise ConfigError(f"total_steps={cfg.total_steps} is less than one iteration (steps_per_iter={cfg.steps_per_iter})")
+    if cfg.mmpo_update not in ("sequential", "simultaneous"):
+        raise ConfigError(f"mmpo_update={cfg.mmpo_update!r}; valid choices: sequential, simultaneous")
+    if cfg.divergence not in ("kl", "alpha"):
+        raise ConfigError(f"divergence={cfg.divergence!r}; valid choices: kl, alpha")
+
+
+def _near_divisors(n: int, k: int) -> str:
+    divs = [d for d in range(1, n + 1) if n % d == 0]
+    divs.sort(key=lambda d: abs(d - k))
+    return ", ".join(str(d) for d in sorted(divs[:4]))
+
+
+# name -> (test, description of the valid range)
+_HP_RANGES: dict[str, tuple[Any, str]] = {
+    "eps": (lambda v: 0 < v < math.inf, "eps > 0 (finite)"),
+    "beta": (lambda v: not math.isnan(v) and v > -math.inf, "a real number, or none (+inf: entropy term off)"),
+    "alpha": (lambda v: -50 <= v <= 50, "-50 <= alpha <= 50"),
+    "beta_f": (lambda v: 0 <= v < math.inf, "beta_f >= 0"),
+    "lr": (lambda v: 0 < v < 1, "0 < lr < 1"),
+    "lr_value": (lambda v: 0 < v < 1, "0 < lr_value < 1"),
+    "gamma": (lambda v: 0 < v <= 1, "0 < gamma <= 1"),
+    "lam": (lambda v: 0 <= v <= 1, "0 <= lam <= 1"),
+    "clip": (lambda v: 0 < v < 1, "0 < clip < 1"),
+    "delta": (lambda v: 0 < v < math.inf, "delta > 0"),
+    "damping": (lambda v: 0 <= v < math.inf, "damping >= 0"),
+    "kl_target": (lambda v: 0 < v < math.inf, "kl_target > 0"),
+    "beta_kl": (lambda v: 0 < v < math.inf, "beta_kl > 0"),
+    "value_coef": (lambda v: 0 <= v < math.inf, "value_coef >= 0"),
+    "max_grad_norm": (lambda v: 0 < v, "max_grad_norm > 0 (inf: no clipping)"),
+}
+
+
+def validate_hparam(name: str, value: float) -> None:
+    """Raise `ConfigError` if one hyperparameter value is out of range."""
+    if name not in _HP_RANGES:
+        raise ConfigError(f"unknown hyperparameter {name!r}; valid: {', '.join(HPARAM_NAMES)}")
+    test, desc = _HP_RANGES[name]
+    try:
+        v = float(value)
+    except (TypeError, ValueError):
+        raise ConfigError(f"{name}={value!r} is not a number; expected {desc}") from None
+    if math.isnan(v) or not test(v):
+        raise ConfigError(f"{name}={value!r} is out of range; expected {desc}")
+
+
+def validate_hparams(hp: Hyperparams) -> None:
+    """Validate every field of a (scalar, unbatched) `Hyperparams`."""
+    for name, value in hp.to_dict().items():
+        validate_hparam(name, value)
