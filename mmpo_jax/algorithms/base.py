@@ -1,0 +1,93 @@
+"""What every algorithm shares: the update batch, the state layout, Adam with a traced learning rate,
+and the epochs x minibatches loop.
+
+Every algorithm module exposes `make(static, nets) -> Algorithm(init, update)`:
+  init(key, hparams) -> AlgoState
+  update(state, batch, hparams, key, progress) -> (AlgoState, info: dict[str, scalar])
+`progress` is the fraction of training done before this iteration (for PPO's linear annealing).
+Batch arrays are flat [B] = [T] (time and environments merged).
+"""
+
+from __future__ import annotations
+
+from typing import Any, Callable, NamedTuple
+
+import flax.struct
+import jax
+import jax.numpy as jnp
+import optax
+
+from mmpo_jax.networks import PolicyParams
+
+# baselines' Adam epsilon (ppo2, trpo_mpi's value Adam); optax's default is 1e-8.
+ADAM_EPS = 1e-5
+
+
+class Batch(NamedTuple):
+    """One iteration's data, flattened to [B]; `mean_old`/`log_std_old` are pi_old's parameters."""
+
+    obs: jax.Array          # [B, O]
+    action: jax.Array       # [B, A]
+    log_prob_old: jax.Array  # [B]
+    advantage: jax.Array    # [B] GAE advantages (not normalised)
+    returns: jax.Array      # [B] R_t = A_t + V_old(s_t)  (Eq. 3.8 target)
+    value_old: jax.Array    # [B] V_old(s_t)
+    mean_old: jax.Array     # [B, A]
+    log_std_old: jax.Array  # [A]
+
+
+@flax.struct.dataclass
+class AlgoState:
+    """Policy and value parameters plus algorithm-specific optimizer states and extras."""
+
+    policy: PolicyParams
+    value: Any
+    opt: Any      # algorithm-specific NamedTuple of optax states
+    extra: Any    # algorithm-specific traced scalars (e.g. PPO-KL's adaptive beta)
+
+
+class Algorithm(NamedTuple):
+    init: Callable
+    update: Callable
+
+
+def adam() -> optax.GradientTransformation:
+    """Adam's moment scaling alone; the traced learning rate is applied in `adam_step`."""
+    return optax.scale_by_adam(eps=ADAM_EPS)
+
+
+def adam_step(params: Any, grads: Any, opt_state: Any, lr: jax.Array) -> tuple[Any, Any]:
+    """One Adam *descent* step with a traced learning rate: params - lr * adam(grads)."""
+    updates, opt_state = adam().update(grads, opt_state, params)
+    return jax.tree.map(lambda p, u: p - lr * u, params, updates), opt_state
+
+
+def normalize_advantages(adv: jax.Array) -> jax.Array:
+    """Mean 0, std 1 over the given (mini)batch, as the PPO baseline does."""
+    return (adv - adv.mean()) / (adv.std() + 1e-8)
+
+
+def take(batch: Batch, idx: jax.Array) -> Batch:
+    """Minibatch `idx` [K] of a flat batch; log_std_old is shared, not indexed."""
+    return batch._replace(**{f: getattr(batch, f)[idx] for f in Batch._fields if f != "log_std_old"})
+
+
+def minibatch_epochs(body: Callable, carry: Any, batch_size: int, minibatch_size: int, epochs: int,
+                     key: jax.Array) -> tuple[Any, Any]:
+    """Scan `body(carry, idx [K]) -> (carry, info)` over `epochs` shuffled passes of K-sized minibatches.
+
+    Returns the final carry and info stacked to [epochs, batch_size // K].
+    """
+    n_mb = batch_size // minibatch_size
+
+    def epoch(c: Any, k: jax.Array) -> tuple[Any, Any]:
+        perm = jax.random.permutation(k, batch_size).reshape(n_mb, minibatch_size)
+        return jax.lax.scan(body, c, perm)
+
+    return jax.lax.scan(epoch, carry, jax.random.split(key, epochs))
+
+
+def tree_all_finite(tree: Any) -> jax.Array:
+    """True when every leaf of the pytree is finite."""
+    leaves = [jnp.all(jnp.isfinite(x)) for x in jax.tree.leaves(tree)]
+    return jnp.all(jnp.stack(leaves)) if leaves else jnp.asarray(True)

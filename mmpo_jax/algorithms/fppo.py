@@ -1,0 +1,60 @@
+"""f-PPO: the alpha-divergence penalised surrogate (Chapter 4, Algorithm 2, Eq. 4.4; SPEC section 4).
+
+Per minibatch: theta <- Adam ascending mean[r_t A_t] - beta_f * mean[d_t], with
+d_t = f_{1-alpha}(r_t) = r_t f_alpha(1/r_t) the per-sample estimate of D_alpha(pi_old || pi_theta)
+over a_t ~ pi_old; phi <- Adam descending the value loss (Eq. 4.6). Advantages are normalised per
+minibatch. alpha and beta_f are traced: one compile serves the seven alphas of Fig. 4.2.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+
+from mmpo_jax import losses
+from mmpo_jax.algorithms import base
+from mmpo_jax.networks import Networks, gaussian_log_prob
+
+
+class FPPOOpt(NamedTuple):
+    policy: object
+    value: object
+
+
+def make(static, nets: Networks) -> base.Algorithm:
+    """f-PPO for a `StaticConfig` (minibatch size K = 128 in Table A.2, epochs)."""
+    opt = base.adam()
+
+    def init(key, hparams) -> base.AlgoState:
+        del hparams
+        policy, value = nets.init(key)
+        return base.AlgoState(policy=policy, value=value, opt=FPPOOpt(opt.init(policy), opt.init(value)),
+                              extra=())
+
+    def minibatch(state: base.AlgoState, mb: base.Batch, hp) -> tuple[base.AlgoState, dict]:
+        adv = base.normalize_advantages(mb.advantage)
+
+        def neg_objective(p):
+            mean, log_std = nets.policy(p, mb.obs)
+            log_ratio = gaussian_log_prob(mean, log_std, mb.action) - mb.log_prob_old
+            obj, info = losses.fppo_objective(log_ratio, adv, hp.alpha, hp.beta_f)
+            return -obj, info
+
+        (neg_obj, info), g = jax.value_and_grad(neg_objective, has_aux=True)(state.policy)
+        policy, opt_pi = base.adam_step(state.policy, g, state.opt.policy, hp.lr)
+        v_fn = lambda v: losses.value_loss(nets.value(v, mb.obs), mb.returns)  # noqa: E731
+        (l_v, _), g_v = jax.value_and_grad(v_fn, has_aux=True)(state.value)
+        value, opt_v = base.adam_step(state.value, g_v, state.opt.value, hp.lr_value)
+        new = state.replace(policy=policy, value=value, opt=FPPOOpt(opt_pi, opt_v))
+        return new, {"loss_objective": neg_obj, "divergence": info.divergence, "loss_value": l_v}
+
+    def update(state: base.AlgoState, batch: base.Batch, hp, key, progress):
+        del progress
+        body = lambda s, idx: minibatch(s, base.take(batch, idx), hp)  # noqa: E731
+        state, info = base.minibatch_epochs(body, state, batch.obs.shape[0], static.minibatch_size,
+                                            static.epochs, key)
+        return state, jax.tree.map(jnp.mean, info)
+
+    return base.Algorithm(init, update)

@@ -1,0 +1,87 @@
+"""MMPO and MMPO+Ent (Chapter 3, Algorithm 1; SPEC section 3).
+
+Per minibatch, in Algorithm 1's order, each with its own Adam (lr = hparams.lr, value: lr_value):
+  1. theta <- Adam_J ascending J = mean[r_t A_t]                                    (Eq. 3.6)
+  2. theta <- Adam_KL descending L_KL = max(mean[KL(pi_theta || pi_old)] - eps, 0)   (Eq. 3.7),
+     at the theta after step 1 (`mmpo_update="sequential"`, default) or at the same theta as step 1
+     (`"simultaneous"`).
+  3. log_std <- Adam_Ent descending L_Ent = max(mean[H(pi_theta) - H(pi_old)] - beta, 0)
+     (Sec. 3.2.2; beta = +inf switches it off: zero gradient, so Adam_Ent never moves).
+  4. phi <- Adam_V descending mean[(V_phi(s_t) - R_t)^2]                            (Eq. 3.8)
+Advantages are normalised per minibatch. A ramp's gradient is exactly 0 while its constraint holds;
+note that Adam_KL / Adam_Ent still apply their decaying first moment after an active step, as any
+Adam does on a zero gradient — this is the thesis' design of separate optimizers.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+
+from mmpo_jax import losses
+from mmpo_jax.algorithms import base
+from mmpo_jax.networks import Networks, gaussian_log_prob
+
+
+class MMPOOpt(NamedTuple):
+    j: object      # Adam_J over all policy parameters
+    kl: object     # Adam_KL over all policy parameters
+    ent: object    # Adam_Ent over log_std only
+    value: object  # Adam_V
+
+
+def make(static, nets: Networks) -> base.Algorithm:
+    """MMPO for a `StaticConfig` (minibatch size, epochs, update order)."""
+    sequential = static.mmpo_update == "sequential"
+    opt = base.adam()
+
+    def init(key, hparams) -> base.AlgoState:
+        del hparams
+        policy, value = nets.init(key)
+        return base.AlgoState(policy=policy, value=value,
+                              opt=MMPOOpt(opt.init(policy), opt.init(policy), opt.init(policy.log_std),
+                                          opt.init(value)),
+                              extra=())
+
+    def minibatch(state: base.AlgoState, mb: base.Batch, hp) -> tuple[base.AlgoState, dict]:
+        adv = base.normalize_advantages(mb.advantage)
+
+        def neg_surrogate(p):
+            mean, log_std = nets.policy(p, mb.obs)
+            j, info = losses.surrogate_objective(gaussian_log_prob(mean, log_std, mb.action) - mb.log_prob_old, adv)
+            return -j, info
+
+        def kl_loss(p):
+            mean, log_std = nets.policy(p, mb.obs)
+            return losses.mmpo_kl_loss(mean, log_std, mb.mean_old, mb.log_std_old, hp.eps)
+
+        (neg_j, _), g_j = jax.value_and_grad(neg_surrogate, has_aux=True)(state.policy)
+        p1, opt_j = base.adam_step(state.policy, g_j, state.opt.j, hp.lr)
+        (l_kl, kl_info), g_kl = jax.value_and_grad(kl_loss, has_aux=True)(p1 if sequential else state.policy)
+        p2, opt_kl = base.adam_step(p1, g_kl, state.opt.kl, hp.lr)
+
+        ent_fn = lambda ls: losses.mmpo_entropy_loss(ls, mb.log_std_old, hp.beta)  # noqa: E731
+        (l_ent, ent_info), g_ent = jax.value_and_grad(ent_fn, has_aux=True)(p2.log_std)
+        log_std, opt_ent = base.adam_step(p2.log_std, g_ent, state.opt.ent, hp.lr)
+
+        v_fn = lambda v: losses.value_loss(nets.value(v, mb.obs), mb.returns)  # noqa: E731
+        (l_v, _), g_v = jax.value_and_grad(v_fn, has_aux=True)(state.value)
+        value, opt_v = base.adam_step(state.value, g_v, state.opt.value, hp.lr_value)
+
+        new = state.replace(policy=p2.replace(log_std=log_std), value=value,
+                            opt=MMPOOpt(opt_j, opt_kl, opt_ent, opt_v))
+        info = {"loss_surrogate": neg_j, "loss_kl": l_kl, "loss_entropy": l_ent, "loss_value": l_v,
+                "kl_ramp_active": kl_info.active.astype(jnp.float32),
+                "ent_ramp_active": ent_info.active.astype(jnp.float32)}
+        return new, info
+
+    def update(state: base.AlgoState, batch: base.Batch, hp, key, progress):
+        del progress
+        body = lambda s, idx: minibatch(s, base.take(batch, idx), hp)  # noqa: E731
+        state, info = base.minibatch_epochs(body, state, batch.obs.shape[0], static.minibatch_size,
+                                            static.epochs, key)
+        return state, jax.tree.map(jnp.mean, info)
+
+    return base.Algorithm(init, update)

@@ -1,0 +1,95 @@
+"""Policy-mean and value MLPs (Table 3.1) and the diagonal Gaussian policy (SPEC section 1).
+
+Shapes: observations [..., obs_size]; actions [..., action_size]; `log_std` [action_size] is one
+state-independent vector (the thesis' Sigma), initialised to 0. Both networks are
+obs -> 64 -> ReLU -> 64 -> ReLU -> out with orthogonal initialisation (gain sqrt(2) on hidden layers,
+0.01 on the policy output and 1 on the value output, as OpenAI baselines, whose code the thesis ran).
+"""
+
+from __future__ import annotations
+
+from typing import Callable, NamedTuple, Sequence
+
+import flax.linen as nn
+import flax.struct
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+_LOG_2PI = float(np.log(2.0 * np.pi))
+
+
+class MLP(nn.Module):
+    """Fully connected ReLU network with a linear output layer."""
+
+    hidden: Sequence[int]
+    out: int
+    out_gain: float
+
+    @nn.compact
+    def __call__(self, x: jax.Array) -> jax.Array:
+        for width in self.hidden:
+            x = nn.Dense(width, kernel_init=nn.initializers.orthogonal(np.sqrt(2.0)),
+                         bias_init=nn.initializers.zeros)(x)
+            x = nn.relu(x)
+        return nn.Dense(self.out, kernel_init=nn.initializers.orthogonal(self.out_gain),
+                        bias_init=nn.initializers.zeros)(x)
+
+
+@flax.struct.dataclass
+class PolicyParams:
+    """theta = [omega, Sigma]: MLP parameters of the mean and the state-independent log std [A]."""
+
+    mean: dict
+    log_std: jax.Array
+
+
+class Networks(NamedTuple):
+    """Pure functions of one architecture; build with `make_networks`.
+
+    init(key) -> (PolicyParams, value_params)
+    policy(params, obs [..., O]) -> (mean [..., A], log_std [A])
+    value(value_params, obs [..., O]) -> [...]
+    """
+
+    init: Callable
+    policy: Callable
+    value: Callable
+
+
+def make_networks(obs_size: int, action_size: int, hidden: Sequence[int] = (64, 64)) -> Networks:
+    """Policy-mean and value MLPs for the given sizes (Table 3.1)."""
+    mean_net = MLP(tuple(hidden), action_size, 0.01)
+    value_net = MLP(tuple(hidden), 1, 1.0)
+
+    def init(key: jax.Array) -> tuple[PolicyParams, dict]:
+        k_pi, k_v = jax.random.split(key)
+        dummy = jnp.zeros((obs_size,), jnp.float32)
+        policy = PolicyParams(mean=mean_net.init(k_pi, dummy),
+                              log_std=jnp.zeros((action_size,), jnp.float32))
+        return policy, value_net.init(k_v, dummy)
+
+    def policy(params: PolicyParams, obs: jax.Array) -> tuple[jax.Array, jax.Array]:
+        return mean_net.apply(params.mean, obs), params.log_std
+
+    def value(params: dict, obs: jax.Array) -> jax.Array:
+        return value_net.apply(params, obs)[..., 0]
+
+    return Networks(init, policy, value)
+
+
+def gaussian_sample(key: jax.Array, mean: jax.Array, log_std: jax.Array) -> jax.Array:
+    """a ~ N(mean, diag(exp(log_std)^2)); mean [..., A], log_std [A] -> [..., A]."""
+    return mean + jnp.exp(log_std) * jax.random.normal(key, mean.shape, mean.dtype)
+
+
+def gaussian_log_prob(mean: jax.Array, log_std: jax.Array, action: jax.Array) -> jax.Array:
+    """log N(action; mean, diag(exp(2 log_std))) summed over the last axis -> [...]."""
+    z = (action - mean) * jnp.exp(-log_std)
+    return jnp.sum(-0.5 * z * z - log_std - 0.5 * _LOG_2PI, axis=-1)
+
+
+def mean_action(mean: jax.Array, log_std: jax.Array) -> jax.Array:
+    """The deterministic (mean) action used by the mean-action evaluation protocol."""
+    del log_std
+    return mean

@@ -1,0 +1,85 @@
+"""Experience collection: a `lax.scan` of vmapped policy sampling and `env.step`.
+
+Shape convention: time-major [L, N] with L = T / N steps per environment and N environments.
+Observation normalisation and reward scaling (SPEC section 7) happen here, on the fly, as baselines'
+VecNormalize does: the running observation statistics are updated with each step's observations
+before they are normalised, and rewards are divided by the running std of the discounted return.
+Logged returns are raw rewards.
+"""
+
+from __future__ import annotations
+
+from typing import Any, NamedTuple
+
+import flax.struct
+import jax
+import jax.numpy as jnp
+
+from mmpo_jax import normalization as norm
+from mmpo_jax.networks import Networks, PolicyParams, gaussian_log_prob, gaussian_sample
+
+
+class Transition(NamedTuple):
+    """One step of N environments; stacked by the scan to [L, N, ...]."""
+
+    obs: jax.Array            # [N, O] normalised observation the policy saw
+    action: jax.Array         # [N, A] unclipped sample (log-probs use it; the env got clip(a, -1, 1))
+    log_prob: jax.Array       # [N] log pi_old(a|s)
+    reward: jax.Array         # [N] raw environment reward
+    scaled_reward: jax.Array  # [N] reward used for learning (scaled when static.scale_reward)
+    terminated: jax.Array     # [N] bool: bootstrap 0
+    truncated: jax.Array      # [N] bool: bootstrap V(next_obs)
+    next_obs: jax.Array       # [N, O] normalised true next observation (before any reset)
+    episode_return: jax.Array  # [N] raw return of the episode that ended at this step, else 0
+    episode_done: jax.Array   # [N] bool: an episode ended at this step
+
+
+@flax.struct.dataclass
+class Collector:
+    """What the rollout carries between iterations (all batched over N environments)."""
+
+    env: Any                          # EnvState [N]
+    obs_rms: norm.RunningMeanStd      # [O]
+    reward_scaler: norm.RewardScaler  # [N]
+    ep_return: jax.Array              # [N] raw return of the running episodes
+
+
+def init_collector(env, key: jax.Array, num_envs: int) -> Collector:
+    """Reset N environments with independent keys and empty statistics."""
+    env_state = jax.vmap(env.reset)(jax.random.split(key, num_envs))
+    return Collector(env=env_state, obs_rms=norm.rms_init((env.observation_size,)),
+                     reward_scaler=norm.reward_scaler_init(num_envs),
+                     ep_return=jnp.zeros((num_envs,), jnp.float32))
+
+
+def _normalize(obs_rms: norm.RunningMeanStd, obs: jax.Array, enabled: bool) -> jax.Array:
+    return norm.rms_normalize(obs_rms, obs) if enabled else obs
+
+
+def collect(env, nets: Networks, policy: PolicyParams, collector: Collector, key: jax.Array,
+            gamma: jax.Array, length: int, normalize_obs: bool = True,
+            scale_reward: bool = True) -> tuple[Collector, Transition]:
+    """Run `length` steps of the N environments under `policy`; returns Transition [length, N]."""
+
+    def step(c: Collector, k: jax.Array) -> tuple[Collector, Transition]:
+        obs_rms = norm.rms_update(c.obs_rms, c.env.obs) if normalize_obs else c.obs_rms
+        obs = _normalize(obs_rms, c.env.obs, normalize_obs)
+        mean, log_std = nets.policy(policy, obs)
+        action = gaussian_sample(k, mean, log_std)
+        env_state, res = jax.vmap(env.step)(c.env, jnp.clip(action, -1.0, 1.0))
+        done = jnp.logical_or(res.terminated, res.truncated)
+        if scale_reward:
+            scaler, scaled = norm.reward_scaler_step(c.reward_scaler, res.reward, done, gamma)
+        else:
+            scaler, scaled = c.reward_scaler, res.reward
+        ep_return = c.ep_return + res.reward
+        tr = Transition(obs=obs, action=action, log_prob=gaussian_log_prob(mean, log_std, action),
+                        reward=res.reward, scaled_reward=scaled, terminated=res.terminated,
+                        truncated=res.truncated,
+                        next_obs=_normalize(obs_rms, res.final_obs, normalize_obs),
+                        episode_return=jnp.where(done, ep_return, 0.0), episode_done=done)
+        new = Collector(env=env_state, obs_rms=obs_rms, reward_scaler=scaler,
+                        ep_return=jnp.where(done, 0.0, ep_return))
+        return new, tr
+
+    return jax.lax.scan(step, collector, jax.random.split(key, length))

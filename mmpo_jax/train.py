@@ -1,0 +1,130 @@
+"""The training loop: one `jax.lax.scan` over iterations of collect -> GAE -> algorithm update.
+
+`make_trainer(static, env, algorithm)` closes over the static configuration (shapes, loop lengths)
+and returns pure functions of traced `Hyperparams` and keys, so
+`jax.jit(jax.vmap(jax.vmap(train, (None, 0)), (0, None)))` runs a grid x seeds as one program:
+
+    init(hparams, key) -> TrainState
+    run(state, hparams, num_iterations) -> (TrainState, metrics)   # num_iterations: static int
+    train(hparams, key) = run(init(hparams, key), hparams, static.num_iterations)
+
+Running in chunks (`run` twice with n and m iterations) gives exactly the state and metrics of one
+run of n + m iterations: every key lives in the state. Metrics are a dict of float32 arrays
+[num_iterations] (SPEC section 9): env_steps, episode_return (mean raw return of the episodes that
+finished in the iteration, NaN when none did), episodes, entropy, kl (mean KL(new||old) on the batch
+after the update), entropy_change, nan (1 once any non-finite value appeared), plus the algorithm's
+own (loss terms, MMPO's active-ramp shares, f-PPO's divergence estimate, TRPO's step statistics).
+"""
+
+from __future__ import annotations
+
+from typing import Callable, NamedTuple
+
+import flax.struct
+import jax
+import jax.numpy as jnp
+
+from mmpo_jax import divergences, envs, rollout
+from mmpo_jax.algorithms import base
+from mmpo_jax.algorithms.registry import get_algorithm
+from mmpo_jax.config import Hyperparams, StaticConfig, validate_static
+from mmpo_jax.gae import generalized_advantage_estimation
+from mmpo_jax.networks import Networks, make_networks
+
+
+@flax.struct.dataclass
+class TrainState:
+    """Everything a run needs to continue: parameters, optimizer states, normalisation statistics,
+    environment states, the PRNG key and the iteration counter."""
+
+    algo: base.AlgoState
+    collector: rollout.Collector
+    key: jax.Array
+    iteration: jax.Array  # int32
+    nan: jax.Array        # bool, sticky: a non-finite parameter or KL appeared
+
+
+class Trainer(NamedTuple):
+    static: StaticConfig
+    env: object
+    nets: Networks
+    algorithm: base.Algorithm
+    init: Callable
+    run: Callable
+    iteration: Callable
+
+
+def _flat(x: jax.Array) -> jax.Array:
+    """[L, N, ...] -> [L * N, ...]."""
+    return x.reshape((-1,) + x.shape[2:])
+
+
+def make_batch(nets: Networks, algo: base.AlgoState, traj: rollout.Transition, hp: Hyperparams) -> base.Batch:
+    """GAE advantages (termination and truncation apart) and pi_old's parameters, flattened to [T]."""
+    values = nets.value(algo.value, traj.obs)
+    next_values = nets.value(algo.value, traj.next_obs)
+    adv = generalized_advantage_estimation(traj.scaled_reward, values, next_values, traj.terminated,
+                                           traj.truncated, hp.gamma, hp.lam)
+    obs = _flat(traj.obs)
+    mean_old, log_std_old = nets.policy(algo.policy, obs)
+    return base.Batch(obs=obs, action=_flat(traj.action), log_prob_old=_flat(traj.log_prob),
+                      advantage=_flat(adv), returns=_flat(adv + values), value_old=_flat(values),
+                      mean_old=mean_old, log_std_old=log_std_old)
+
+
+def _episode_stats(traj: rollout.Transition) -> tuple[jax.Array, jax.Array]:
+    count = jnp.sum(traj.episode_done.astype(jnp.float32))
+    mean = jnp.where(count > 0, jnp.sum(traj.episode_return) / jnp.maximum(count, 1.0), jnp.nan)
+    return mean, count
+
+
+def make_trainer(static: StaticConfig, env=None, algorithm: base.Algorithm | None = None) -> Trainer:
+    """Pure init/run functions for one run of `static` (vmap them over seeds and Hyperparams)."""
+    validate_static(static)
+    env = env if env is not None else envs.make(static.task, episode_length=static.episode_length)
+    nets = make_networks(env.observation_size, env.action_size, static.hidden)
+    algorithm = algorithm if algorithm is not None else get_algorithm(static, nets)
+    n_iter = static.num_iterations
+
+    def init(hp: Hyperparams, key: jax.Array) -> TrainState:
+        k_algo, k_env, k_run = jax.random.split(key, 3)
+        return TrainState(algo=algorithm.init(k_algo, hp),
+                          collector=rollout.init_collector(env, k_env, static.num_envs),
+                          key=k_run, iteration=jnp.zeros((), jnp.int32), nan=jnp.zeros((), bool))
+
+    def iteration(state: TrainState, hp: Hyperparams) -> tuple[TrainState, dict]:
+        key, k_roll, k_upd = jax.random.split(state.key, 3)
+        collector, traj = rollout.collect(env, nets, state.algo.policy, state.collector, k_roll, hp.gamma,
+                                          static.rollout_length, static.normalize_obs, static.scale_reward)
+        batch = make_batch(nets, state.algo, traj, hp)
+        progress = state.iteration.astype(jnp.float32) / n_iter
+        algo, info = algorithm.update(state.algo, batch, hp, k_upd, progress)
+
+        mean_new, log_std_new = nets.policy(algo.policy, batch.obs)
+        kl = jnp.mean(divergences.gaussian_kl(mean_new, log_std_new, batch.mean_old, batch.log_std_old))
+        entropy = divergences.gaussian_entropy(log_std_new)
+        finite = base.tree_all_finite((algo.policy, algo.value)) & jnp.isfinite(kl)
+        nan = state.nan | ~finite
+        ep_return, episodes = _episode_stats(traj)
+        metrics = {"env_steps": (state.iteration + 1).astype(jnp.float32) * static.steps_per_iter,
+                   "episode_return": ep_return, "episodes": episodes, "entropy": entropy, "kl": kl,
+                   "entropy_change": entropy - divergences.gaussian_entropy(batch.log_std_old),
+                   "nan": nan.astype(jnp.float32), **info}
+        metrics = {k: jnp.asarray(v, jnp.float32) for k, v in metrics.items()}
+        new = TrainState(algo=algo, collector=collector, key=key, iteration=state.iteration + 1, nan=nan)
+        return new, metrics
+
+    def run(state: TrainState, hp: Hyperparams, num_iterations: int) -> tuple[TrainState, dict]:
+        return jax.lax.scan(lambda s, _: iteration(s, hp), state, None, length=num_iterations)
+
+    return Trainer(static, env, nets, algorithm, init, run, iteration)
+
+
+def make_train(static: StaticConfig, env=None, algorithm: base.Algorithm | None = None) -> Callable:
+    """train(hparams, key) -> (TrainState, metrics [static.num_iterations]); pure, jit/vmap-able."""
+    t = make_trainer(static, env, algorithm)
+
+    def train(hp: Hyperparams, key: jax.Array):
+        return t.run(t.init(hp, key), hp, static.num_iterations)
+
+    return train
