@@ -1,0 +1,417 @@
+"""Tables and plots of one or several run directories.
+
+    python -m experiments.report RUN_DIR                 # regenerate RUN_DIR's summary and plots
+    python -m experiments.report RUN_A RUN_B --out DIR   # merge runs of one preset (split by task)
+
+Reads `config.json`, `results.json` and `metrics.npz` (experiments/runner.py writes them) and writes
+`summary.md`, `summary.csv`, `normalized.csv` (grids: Table 3.3-style score) and `plots/returns.png`,
+`plots/entropy.png`, `plots/kl.png` (one panel per task, mean over seeds with the std shaded).
+
+Conventions: scores are means over the seeds whose run stayed finite (a NaN run is reported, not
+averaged); std is the population std over those seeds (ddof=0). Normalised score per task:
+(score - random) / (best - random), best = the best configuration of the merged runs on that task,
+random = uniform random actions under the same protocol; averaged over tasks.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import sys
+import warnings
+from typing import Any
+
+import numpy as np
+
+from experiments import files
+from experiments.presets import THESIS_IDS, THESIS_TASKS
+
+PLOTS = (  # metric, file, y label, title
+    ("episode_return", "returns.png", "episode return (raw reward sum)", "Average return during training"),
+    ("entropy", "entropy.png", "policy entropy (nats)", "Policy entropy"),
+    ("kl", "kl.png", "mean KL(new || old) per iteration (nats)", "KL divergence of each update"),
+)
+
+
+# ----------------------------------------------------------------------------------------- loading
+
+def load_run(run_dir: str) -> dict[str, Any]:
+    """config.json + results.json + metrics.npz of a finished run directory."""
+    for f in ("config.json", "results.json", "metrics.npz"):
+        if not os.path.exists(os.path.join(run_dir, f)):
+            raise FileNotFoundError(f"{run_dir} has no {f}: not a finished run directory "
+                                    f"(rerun its sweep command to finish it)")
+    with open(os.path.join(run_dir, "config.json")) as f:
+        cfg = json.load(f)
+    with open(os.path.join(run_dir, "results.json")) as f:
+        res = json.load(f)
+    metrics = files.load_npz(os.path.join(run_dir, "metrics.npz"))
+    groups = []
+    for g in res["groups"]:
+        g = dict(g)
+        for k in ("sampled", "mean_action"):
+            g[k] = files.floats(g[k])
+        g["nan"] = np.asarray(g["nan"], bool)
+        g["nan_iteration"] = np.asarray(g["nan_iteration"], int)
+        g["metrics"] = {k.split("/", 2)[2]: v for k, v in metrics.items()
+                        if k.startswith(f"{g['task']}/{g['group']}/")}
+        g["run_dir"] = run_dir
+        groups.append(g)
+    return {"dirs": [run_dir], "preset": cfg.get("preset"), "reference": cfg.get("reference", {}),
+            "tasks": list(res["tasks"]), "random": res["random"], "groups": groups,
+            "device": res.get("device", "?"), "command": cfg.get("command", "")}
+
+
+def merge(runs: list[dict[str, Any]]) -> dict[str, Any]:
+    """Several runs of one preset (split by task) -> one. The first run wins a task seen twice."""
+    presets = {r["preset"] for r in runs}
+    if len(presets) > 1:
+        warnings.warn(f"merging runs of different presets {sorted(map(str, presets))}")
+    out = {"dirs": [], "preset": runs[0]["preset"], "reference": runs[0]["reference"], "tasks": [],
+           "random": {}, "groups": [], "device": ", ".join(dict.fromkeys(r["device"] for r in runs)),
+           "command": "; ".join(r["command"] for r in runs)}
+    seen = set()
+    for r in runs:
+        out["dirs"] += r["dirs"]
+        for g in r["groups"]:
+            if (g["task"], g["group"]) in seen:
+                warnings.warn(f"{g['task']}/{g['group']} appears in several runs; keeping {out['groups'][0]['run_dir']}'s")
+                continue
+            seen.add((g["task"], g["group"]))
+            out["groups"].append(g)
+        for t in r["tasks"]:
+            if t not in out["tasks"]:
+                out["tasks"].append(t)
+                out["random"][t] = r["random"][t]
+    order = {t: i for i, t in enumerate(THESIS_TASKS)}
+    out["tasks"].sort(key=lambda t: order.get(t, len(order)))
+    return out
+
+
+def load(run_dirs: list[str]) -> dict[str, Any]:
+    runs = [load_run(d) for d in run_dirs]
+    return runs[0] if len(runs) == 1 else merge(runs)
+
+
+# ------------------------------------------------------------------------------------------ tables
+
+def _stats(x: np.ndarray, ok: np.ndarray) -> tuple[float, float, int]:
+    v = x[ok & np.isfinite(x)]
+    if v.size == 0:
+        return math.nan, math.nan, 0
+    return float(np.mean(v)), float(np.std(v)), int(v.size)
+
+
+def task_name(task: str) -> str:
+    return THESIS_IDS.get(task, task)
+
+
+def labels_in_order(data) -> list[str]:
+    return list(dict.fromkeys(lab for g in data["groups"] for lab in g["labels"]))
+
+
+def final_rows(data) -> list[dict[str, Any]]:
+    """One row per task x configuration: Table 3.4-style scores, NaN seeds, normalised score."""
+    rows = []
+    ref = data["reference"].get("final", {})
+    for task in data["tasks"]:
+        rnd = data["random"][task]["mean"]
+        task_rows = []
+        for g in (g for g in data["groups"] if g["task"] == task):
+            for c, label in enumerate(g["labels"]):
+                ok = ~g["nan"][c]
+                sm, ss, n = _stats(g["sampled"][c], ok)
+                mm, ms, _ = _stats(g["mean_action"][c], ok)
+                bad = [f"{g['seeds'][s]}@{g['nan_iteration'][c][s]}" if g["nan_iteration"][c][s] > 0 else str(g["seeds"][s])
+                       for s in np.nonzero(g["nan"][c])[0]]
+                th = ref.get(task, {}).get(label)
+                task_rows.append({
+                    "task": task, "thesis_id": task_name(task), "group": g["group"], "algo": g["algo"],
+                    "label": label, "seeds": len(g["seeds"]), "valid_seeds": n,
+                    "sampled_mean": sm, "sampled_std": ss, "mean_action_mean": mm, "mean_action_std": ms,
+                    "random": rnd, "nan_seeds": " ".join(bad),
+                    "thesis_mean": th[0] if th else math.nan, "thesis_std": th[1] if th else math.nan,
+                    "hparams": g["points"][c]})
+        for key in ("sampled", "mean_action"):
+            best = max((r[f"{key}_mean"] for r in task_rows if math.isfinite(r[f"{key}_mean"])), default=math.nan)
+            for r in task_rows:
+                d = best - rnd
+                r[f"normalized_{key}"] = (r[f"{key}_mean"] - rnd) / d if d > 0 else math.nan
+        rows += task_rows
+    return rows
+
+
+def normalized_rows(data, rows=None) -> list[dict[str, Any]]:
+    """Table 3.3-style: per configuration the per-task normalised scores and their average."""
+    rows = rows if rows is not None else final_rows(data)
+    ref = data["reference"].get("normalized", {})
+    out = []
+    for label in labels_in_order(data):
+        mine = [r for r in rows if r["label"] == label]
+        per_task = {r["task"]: r["normalized_sampled"] for r in mine}
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", RuntimeWarning)
+            avg = float(np.nanmean([r["normalized_sampled"] for r in mine])) if mine else math.nan
+            avg_m = float(np.nanmean([r["normalized_mean_action"] for r in mine])) if mine else math.nan
+        missing = [task_name(r["task"]) for r in mine if not math.isfinite(r["normalized_sampled"])]
+        out.append({"label": label, "group": mine[0]["group"] if mine else "", "per_task": per_task,
+                    "average_sampled": avg, "average_mean_action": avg_m,
+                    "tasks_missing": ", ".join(missing), "thesis": ref.get(label, math.nan)})
+    return out
+
+
+def _pm(m: float, s: float, bold: bool = False, digits: int = 2) -> str:
+    if not math.isfinite(m):
+        return "NaN"
+    t = f"{m:.{digits}f} ± {s:.{digits}f}"
+    return f"**{t}**" if bold else t
+
+
+def _num(x: float, digits: int = 3) -> str:
+    return f"{x:.{digits}f}" if math.isfinite(x) else "–"
+
+
+def summary_markdown(data) -> str:
+    rows = final_rows(data)
+    labels = labels_in_order(data)
+    seeds = sorted({len(g["seeds"]) for g in data["groups"]})
+    eps = sorted({int(data["random"][t].get("episodes", 0)) for t in data["tasks"]})
+    lines = [f"# Sweep {data['preset'] or ''}".rstrip(),
+             "",
+             f"Run directories: {', '.join(data['dirs'])}  ",
+             f"Device: {data['device']}  ",
+             f"Command: `{data['command']}`  ",
+             f"Tasks: {', '.join(task_name(t) for t in data['tasks'])}; seeds per configuration: "
+             f"{'/'.join(map(str, seeds))}; evaluation episodes per seed: {'/'.join(map(str, eps))}.",
+             ""]
+    for key, title in (("sampled", "sampled actions (thesis protocol)"), ("mean_action", "mean action")):
+        lines += [f"## Final return, {title}: mean ± std over seeds", "",
+                  "| Task | " + " | ".join(labels) + " | random |",
+                  "|---" * (len(labels) + 2) + "|"]
+        for task in data["tasks"]:
+            tr = {r["label"]: r for r in rows if r["task"] == task}
+            best = max((r[f"{key}_mean"] for r in tr.values() if math.isfinite(r[f"{key}_mean"])), default=math.nan)
+            cells = []
+            for lab in labels:
+                r = tr.get(lab)
+                if r is None:
+                    cells.append("")
+                    continue
+                c = _pm(r[f"{key}_mean"], r[f"{key}_std"], len(labels) > 1 and r[f"{key}_mean"] == best)
+                if r["nan_seeds"]:
+                    c += f" (NaN: seed {r['nan_seeds']})"
+                if key == "sampled" and math.isfinite(r["thesis_mean"]):
+                    c += f"<br>thesis {_pm(r['thesis_mean'], r['thesis_std'])}"
+                cells.append(c)
+            lines.append(f"| {task_name(task)} | " + " | ".join(cells) + f" | {_num(data['random'][task]['mean'], 2)} |")
+        lines.append("")
+    if len(labels) > 1:
+        norm = normalized_rows(data, rows)
+        has_ref = any(math.isfinite(n["thesis"]) for n in norm)
+        lines += ["## Normalised score (Table 3.3 style)", "",
+                  "Per task (score − random) / (best − random), best = best configuration here; sampled-action "
+                  "scores, averaged over tasks (the mean-action average beside it).", "",
+                  "| Configuration | " + " | ".join(task_name(t) for t in data["tasks"])
+                  + " | average | average (mean action) |" + (" thesis |" if has_ref else ""),
+                  "|---" * (len(data["tasks"]) + 3 + has_ref) + "|"]
+        best = max((n["average_sampled"] for n in norm if math.isfinite(n["average_sampled"])), default=math.nan)
+        for n in norm:
+            avg = _num(n["average_sampled"])
+            if n["average_sampled"] == best:
+                avg = f"**{avg}**"
+            if n["tasks_missing"]:
+                avg += f" (no score: {n['tasks_missing']})"
+            lines.append(f"| {n['label']} | " + " | ".join(_num(n["per_task"].get(t, math.nan)) for t in data["tasks"])
+                         + f" | {avg} | {_num(n['average_mean_action'])} |"
+                         + (f" {_num(n['thesis'])} |" if has_ref else ""))
+        lines.append("")
+    bad = [r for r in rows if r["nan_seeds"]]
+    lines += ["## Non-finite runs", ""]
+    if bad:
+        lines += [f"- {task_name(r['task'])} / {r['label']}: NaN in seed(s) {r['nan_seeds']} (seed@iteration); "
+                  f"scores above use the other {r['valid_seeds']} seed(s)" for r in bad]
+    else:
+        lines.append("None: every run stayed finite.")
+    lines += ["", "## Timing", "", "| Task | group | configs x seeds | compile (s) | training (s) | env steps/s (all runs) |",
+              "|---|---|---|---|---|---|"]
+    for g in data["groups"]:
+        t = g["timing"]
+        sps = t["env_steps"] / t["run_s"] if t.get("run_s") else math.nan
+        lines.append(f"| {task_name(g['task'])} | {g['group']} | {len(g['labels'])} x {len(g['seeds'])} | "
+                     f"{t['compile_s']:.1f} | {t['run_s']:.1f} | {sps:,.0f} |")
+    lines += ["", "Plots: `plots/returns.png`, `plots/entropy.png`, `plots/kl.png`. "
+              "Tables as CSV: `summary.csv`, `normalized.csv`.", ""]
+    if data["reference"].get("title"):
+        lines.insert(8, f"Thesis reference shown beside the scores: {data['reference']['title']}.\n")
+    return "\n".join(lines)
+
+
+def _csv(rows: list[list[Any]]) -> str:
+    def cell(x):
+        if isinstance(x, float):
+            return "" if not math.isfinite(x) else repr(x)
+        s = str(x)
+        return f'"{s}"' if any(ch in s for ch in ',"\n') else s
+    return "\n".join(",".join(cell(x) for x in r) for r in rows) + "\n"
+
+
+def summary_csv(data, rows=None) -> str:
+    rows = rows if rows is not None else final_rows(data)
+    cols = ["task", "thesis_id", "group", "algo", "label", "seeds", "valid_seeds", "sampled_mean", "sampled_std",
+            "mean_action_mean", "mean_action_std", "random", "normalized_sampled", "normalized_mean_action",
+            "nan_seeds", "thesis_mean", "thesis_std"]
+    hp_keys = list(dict.fromkeys(k for r in rows for k in r["hparams"]))
+    out = [cols + hp_keys]
+    for r in rows:
+        out.append([r[c] for c in cols] + [files.jsonable_back(r["hparams"].get(k)) if k != "beta" or r["hparams"].get(k) is not None
+                                           else "none" for k in hp_keys])
+    return _csv(out)
+
+
+def normalized_csv(data, rows=None) -> str:
+    norm = normalized_rows(data, rows)
+    out = [["label", "group"] + list(data["tasks"]) + ["average_sampled", "average_mean_action", "thesis"]]
+    for n in norm:
+        out.append([n["label"], n["group"]] + [n["per_task"].get(t, math.nan) for t in data["tasks"]]
+                   + [n["average_sampled"], n["average_mean_action"], n["thesis"]])
+    return _csv(out)
+
+
+# ------------------------------------------------------------------------------------------- plots
+
+def curve(g: dict, c: int, metric: str) -> tuple[np.ndarray, np.ndarray, np.ndarray, int]:
+    """x (env steps), mean and std over seeds of `metric` for point c; a seed stops counting once NaN.
+
+    Episode returns are carried forward over iterations in which no episode finished (NaN)."""
+    y = np.array(g["metrics"][metric][c], dtype=float)  # [S, I]
+    x = g["metrics"]["env_steps"][c, 0]
+    if metric == "episode_return":
+        for s in range(y.shape[0]):
+            last = np.nan
+            for i in range(y.shape[1]):
+                if np.isfinite(y[s, i]):
+                    last = y[s, i]
+                else:
+                    y[s, i] = last
+    if "nan" in g["metrics"]:
+        y[g["metrics"]["nan"][c] > 0] = np.nan
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)
+        return x, np.nanmean(y, 0), np.nanstd(y, 0), y.shape[0]
+
+
+def plot_metric(data, metric: str, path: str, ylabel: str, title: str) -> str | None:
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    tasks = [t for t in data["tasks"] if any(metric in g["metrics"] for g in data["groups"] if g["task"] == t)]
+    if not tasks:
+        return None
+    labels = labels_in_order(data)
+    cmap = plt.get_cmap("tab10" if len(labels) <= 10 else "tab20")
+    colors = {lab: cmap(i % cmap.N) for i, lab in enumerate(labels)}
+    ncols = min(len(tasks), 4 if len(tasks) != 6 else 3)
+    nrows = math.ceil(len(tasks) / ncols)
+    fig, axes = plt.subplots(nrows, ncols, figsize=(4.6 * ncols, 3.5 * nrows + 0.4 + 0.25 * math.ceil(len(labels) / 3)),
+                             squeeze=False)
+    n_seeds = set()
+    for ax, task in zip(axes.flat, tasks):
+        for g in (g for g in data["groups"] if g["task"] == task):
+            if metric not in g["metrics"]:
+                continue
+            for c, lab in enumerate(g["labels"]):
+                x, m, s, n = curve(g, c, metric)
+                n_seeds.add(n)
+                ax.plot(x, m, color=colors[lab], label=lab, lw=1.5)
+                ax.fill_between(x, m - s, m + s, color=colors[lab], alpha=0.2, lw=0)
+        ax.set_title(task_name(task))
+        ax.set_xlabel("environment steps")
+        ax.set_ylabel(ylabel)
+        ax.ticklabel_format(axis="x", style="sci", scilimits=(0, 0))
+        ax.grid(alpha=0.3)
+    for ax in list(axes.flat)[len(tasks):]:
+        ax.set_visible(False)
+    handles, labs = [], []
+    for ax in axes.flat:
+        for h, lab in zip(*ax.get_legend_handles_labels()):
+            if lab not in labs:
+                handles.append(h)
+                labs.append(lab)
+    seeds_txt = "/".join(map(str, sorted(n_seeds)))
+    fig.suptitle(f"{title}{' (' + data['preset'] + ')' if data['preset'] else ''}: mean over {seeds_txt} seeds, "
+                 f"shaded ± 1 std", fontsize=13)
+    fig.legend(handles, labs, loc="lower center", ncol=min(3, len(labs)), frameon=False, fontsize=10)
+    legend_h = 0.25 * math.ceil(len(labs) / 3) + 0.2
+    fig.tight_layout(rect=(0, legend_h / fig.get_figheight(), 1, 0.95))
+    os.makedirs(os.path.dirname(path), exist_ok=True)
+    tmp = path + ".tmp.png"
+    fig.savefig(tmp, dpi=110)
+    plt.close(fig)
+    os.replace(tmp, path)
+    return path
+
+
+# ------------------------------------------------------------------------------------------- write
+
+def write_report(run_dir: str | list[str], out: str | None = None) -> list[str]:
+    """Write summary.md/.csv, normalized.csv and plots for one run (in place) or a merge (into `out`)."""
+    dirs = [run_dir] if isinstance(run_dir, str) else list(run_dir)
+    data = load(dirs)
+    out = out or dirs[0]
+    rows = final_rows(data)
+    paths = []
+    for name, text in (("summary.md", summary_markdown(data)), ("summary.csv", summary_csv(data, rows)),
+                       ("normalized.csv", normalized_csv(data, rows))):
+        p = os.path.join(out, name)
+        files.atomic_write_text(p, text)
+        paths.append(p)
+    for metric, fname, ylabel, title in PLOTS:
+        p = plot_metric(data, metric, os.path.join(out, "plots", fname), ylabel, title)
+        if p:
+            paths.append(p)
+    return paths
+
+
+def console_summary(run_dir: str | list[str]) -> str:
+    dirs = [run_dir] if isinstance(run_dir, str) else list(run_dir)
+    data = load(dirs)
+    rows = final_rows(data)
+    w = max(len(r["label"]) for r in rows)
+    lines = [f"{'task':26s} {'configuration':{w}s} {'sampled':>22s} {'mean action':>22s}  notes"]
+    for r in rows:
+        note = f"NaN in seed(s) {r['nan_seeds']}" if r["nan_seeds"] else ""
+        if math.isfinite(r["thesis_mean"]):
+            note += f" thesis {_pm(r['thesis_mean'], r['thesis_std'])}"
+        lines.append(f"{task_name(r['task']):26s} {r['label']:{w}s} {_pm(r['sampled_mean'], r['sampled_std']):>22s} "
+                     f"{_pm(r['mean_action_mean'], r['mean_action_std']):>22s}  {note}")
+    if len(labels_in_order(data)) > 1:
+        lines.append("normalised score (average over tasks): " + "; ".join(
+            f"{n['label']}: {_num(n['average_sampled'])}" for n in normalized_rows(data, rows)))
+    return "\n".join(lines)
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(prog="python -m experiments.report", description=__doc__.split("\n\n")[0])
+    ap.add_argument("run_dirs", nargs="+", help="run directories (several: merged, e.g. one preset split by task)")
+    ap.add_argument("--out", help="where to write (default: the run directory; for several, "
+                                  "<parent of the first>/merged-<preset>)")
+    a = ap.parse_args(argv)
+    try:
+        out = a.out
+        if out is None and len(a.run_dirs) > 1:
+            preset = load_run(a.run_dirs[0])["preset"] or "runs"
+            out = os.path.join(os.path.dirname(os.path.abspath(a.run_dirs[0])), f"merged-{preset}")
+        paths = write_report(a.run_dirs, out)
+    except FileNotFoundError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    print(console_summary(a.run_dirs))
+    print("wrote: " + ", ".join(paths))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
