@@ -184,7 +184,9 @@ def summary_markdown(data) -> str:
              f"Device: {data['device']}  ",
              f"Command: `{data['command']}`  ",
              f"Tasks: {', '.join(task_name(t) for t in data['tasks'])}; seeds per configuration: "
-             f"{'/'.join(map(str, seeds))}; evaluation episodes per seed: {'/'.join(map(str, eps))}.",
+             f"{'/'.join(map(str, seeds))}; evaluation episodes per seed: {'/'.join(map(str, eps))}.  ",
+             "Scores: mean ± std (ddof=0) over the seeds whose run stayed finite; bold: best per task."
+             + (f"  \nThesis numbers beside them: {data['reference']['title']}." if data["reference"].get("title") else ""),
              ""]
     for key, title in (("sampled", "sampled actions (thesis protocol)"), ("mean_action", "mean action")):
         lines += [f"## Final return, {title}: mean ± std over seeds", "",
@@ -243,8 +245,6 @@ def summary_markdown(data) -> str:
                      f"{t['compile_s']:.1f} | {t['run_s']:.1f} | {sps:,.0f} |")
     lines += ["", "Plots: `plots/returns.png`, `plots/entropy.png`, `plots/kl.png`. "
               "Tables as CSV: `summary.csv`, `normalized.csv`.", ""]
-    if data["reference"].get("title"):
-        lines.insert(8, f"Thesis reference shown beside the scores: {data['reference']['title']}.\n")
     return "\n".join(lines)
 
 
@@ -318,7 +318,7 @@ def plot_metric(data, metric: str, path: str, ylabel: str, title: str) -> str | 
     fig, axes = plt.subplots(nrows, ncols, figsize=(4.6 * ncols, 3.5 * nrows + 0.4 + 0.25 * math.ceil(len(labels) / 3)),
                              squeeze=False)
     n_seeds = set()
-    for ax, task in zip(axes.flat, tasks):
+    for i, (ax, task) in enumerate(zip(axes.flat, tasks)):
         for g in (g for g in data["groups"] if g["task"] == task):
             if metric not in g["metrics"]:
                 continue
@@ -329,7 +329,8 @@ def plot_metric(data, metric: str, path: str, ylabel: str, title: str) -> str | 
                 ax.fill_between(x, m - s, m + s, color=colors[lab], alpha=0.2, lw=0)
         ax.set_title(task_name(task))
         ax.set_xlabel("environment steps")
-        ax.set_ylabel(ylabel)
+        if i % ncols == 0:  # same quantity in every panel: label the first column only
+            ax.set_ylabel(ylabel)
         ax.ticklabel_format(axis="x", style="sci", scilimits=(0, 0))
         ax.grid(alpha=0.3)
     for ax in list(axes.flat)[len(tasks):]:

@@ -263,7 +263,9 @@ def run_sweep(spec: SweepSpec) -> int:
         progress.say(f"interrupted; rerun the same command to resume from the last checkpoint in {spec.out}")
         return 130
     except CheckpointError as e:
-        progress.say(f"error: {e}\nmove {spec.out}/checkpoints away (or choose another out=) to start over")
+        progress.say("")
+        print(f"error: {e}\nmove {spec.out}/checkpoints away (or choose another out=) to start over",
+              file=sys.stderr)
         raise SystemExit(2)
     assemble(spec.out)
     paths = report.write_report(spec.out)

@@ -1,0 +1,107 @@
+"""experiments.report on synthetic run directories: Table 3.4/3.3-style numbers by hand, NaN seeds
+kept apart, merging runs split by task, plots written."""
+
+import json
+import math
+import os
+
+import numpy as np
+import pytest
+
+from experiments import presets, report
+from experiments.files import atomic_savez, atomic_write_json
+
+MMPO = "MMPO (eps=0.015)"
+ENT = "MMPO+Ent (eps=0.02, beta=-0.003)"
+
+
+def fake_run(path, tasks, sampled, random, nan=None, iters=5):
+    """A run directory of preset table3.4 with given final scores sampled[task] = [C=2, S=3]."""
+    os.makedirs(path, exist_ok=True)
+    points = [{"eps": 0.015, "beta": None}, {"eps": 0.02, "beta": -0.003}]
+    cfg = {"version": 1, "command": f"python -m experiments.sweep preset=table3.4 env={','.join(tasks)}",
+           "preset": "table3.4", "tasks": tasks, "seeds": [0, 1, 2],
+           "groups": [{"name": "mmpo", "algo": "mmpo", "static": {}, "points": points, "labels": [MMPO, ENT]}],
+           "reference": presets.PRESETS["table3.4"].reference}
+    atomic_write_json(os.path.join(path, "config.json"), cfg)
+    groups, metrics = [], {}
+    rng = np.random.default_rng(0)
+    for t in tasks:
+        s = np.asarray(sampled[t], float)
+        bad = np.zeros((2, 3), bool) if nan is None or t not in nan else np.asarray(nan[t])
+        groups.append({"task": t, "group": "mmpo", "algo": "mmpo", "labels": [MMPO, ENT], "points": points,
+                       "seeds": [0, 1, 2], "sampled": s.tolist(), "mean_action": (s + 1).tolist(),
+                       "nan": bad.tolist(), "nan_iteration": np.where(bad, 3, -1).tolist(),
+                       "timing": {"compile_s": 1.0, "run_s": 2.0, "env_steps": 6000.0, "eval_s": 0.1}})
+        steps = np.broadcast_to(np.arange(1, iters + 1) * 1000.0, (2, 3, iters))
+        ret = rng.normal(size=(2, 3, iters)).cumsum(-1)
+        ret[:, :, 1] = np.nan  # an iteration with no finished episode
+        nanm = np.zeros((2, 3, iters))
+        nanm[bad, 3:] = 1.0
+        for k, v in {"env_steps": steps, "episode_return": ret, "entropy": -np.arange(iters) * np.ones((2, 3, 1)),
+                     "kl": np.full((2, 3, iters), 0.01), "nan": nanm}.items():
+            metrics[f"{t}/mmpo/{k}"] = np.asarray(v, np.float32)
+    atomic_savez(os.path.join(path, "metrics.npz"), metrics)
+    atomic_write_json(os.path.join(path, "results.json"), {
+        "preset": "table3.4", "tasks": tasks, "seeds": [0, 1, 2], "groups": groups, "device": "cpu",
+        "random": {t: {"mean": random[t], "per_seed": [random[t]] * 3, "episodes": 20} for t in tasks}})
+    return path
+
+
+SAMPLED = {"hopper": [[10, 20, 30], [40, 50, 60]], "reacher": [[-10, -8, -6], [-4, 1e9, -5]]}
+RANDOM = {"hopper": 0.0, "reacher": -20.0}
+
+
+def test_tables_by_hand(tmp_path):
+    d = fake_run(str(tmp_path / "r"), ["hopper", "reacher"], SAMPLED, RANDOM,
+                 nan={"reacher": [[False] * 3, [False, True, False]]})
+    data = report.load([d])
+    rows = {(r["task"], r["label"]): r for r in report.final_rows(data)}
+    r = rows["hopper", MMPO]
+    assert r["sampled_mean"] == pytest.approx(20) and r["sampled_std"] == pytest.approx(np.std([10, 20, 30]))
+    assert r["mean_action_mean"] == pytest.approx(21)
+    assert r["thesis_mean"] == 3143.46 and r["thesis_std"] == 710.90
+    # the NaN seed of reacher/ENT is excluded (its absurd score too) and reported
+    r = rows["reacher", ENT]
+    assert r["valid_seeds"] == 2 and r["sampled_mean"] == pytest.approx(-4.5) and r["nan_seeds"] == "1@3"
+    # normalised: hopper best 50 -> MMPO 20/50; reacher best -4.5 -> MMPO (-8+20)/(-4.5+20)
+    assert rows["hopper", MMPO]["normalized_sampled"] == pytest.approx(0.4)
+    assert rows["reacher", MMPO]["normalized_sampled"] == pytest.approx(12 / 15.5)
+    norm = {n["label"]: n for n in report.normalized_rows(data)}
+    assert norm[MMPO]["average_sampled"] == pytest.approx((0.4 + 12 / 15.5) / 2)
+    assert norm[ENT]["average_sampled"] == pytest.approx(1.0)
+    md = report.summary_markdown(data)
+    assert "Hopper-v2" in md and "thesis 3143.46 ± 710.90" in md and "NaN: seed 1@3" in md
+    assert "Normalised score" in md and "seed(s) 1@3" in md
+
+
+def test_write_report_and_merge(tmp_path):
+    a = fake_run(str(tmp_path / "a"), ["hopper"], SAMPLED, RANDOM)
+    b = fake_run(str(tmp_path / "b"), ["reacher"], SAMPLED, RANDOM)
+    paths = report.write_report(a)
+    for f in ("summary.md", "summary.csv", "normalized.csv", "plots/returns.png", "plots/entropy.png", "plots/kl.png"):
+        assert os.path.join(a, f) in paths and os.path.getsize(os.path.join(a, f)) > 0
+    csv = open(os.path.join(a, "summary.csv")).read().splitlines()
+    assert csv[0].startswith("task,thesis_id,group,algo,label") and len(csv) == 3
+    assert report.main([a, b]) == 0
+    merged = str(tmp_path / "merged-table3.4")
+    md = open(os.path.join(merged, "summary.md")).read()
+    assert "Hopper-v2" in md and "Reacher-v2" in md
+    norm = open(os.path.join(merged, "normalized.csv")).read().splitlines()
+    assert norm[0] == "label,group,reacher,hopper,average_sampled,average_mean_action,thesis"
+    assert os.path.exists(os.path.join(merged, "plots", "returns.png"))
+
+
+def test_curve_carries_returns_forward_and_drops_nan_seeds(tmp_path):
+    d = fake_run(str(tmp_path / "r"), ["hopper"], SAMPLED, RANDOM, nan={"hopper": [[True, False, False], [False] * 3]})
+    g = report.load([d])["groups"][0]
+    x, m, s, n = report.curve(g, 0, "episode_return")
+    y = g["metrics"]["episode_return"][0]
+    assert list(x) == [1000, 2000, 3000, 4000, 5000] and n == 3
+    assert m[1] == pytest.approx(np.mean(y[:, 0]))             # carried forward over the NaN iteration
+    assert m[4] == pytest.approx(np.mean(y[1:, 4]))            # seed 0 is NaN from iteration 4 on
+
+
+def test_missing_files_exit_2(tmp_path, capsys):
+    assert report.main([str(tmp_path)]) == 2
+    assert "not a finished run directory" in capsys.readouterr().err
