@@ -1,0 +1,322 @@
+"""Environments: the seven thesis tasks (Table 3.2) on brax's MJX backend, plus a toy.
+
+Every task is wrapped in one `Env` type with the same pure interface, for ONE environment
+(vmap outside; rollouts are time-major [T, N] by `jax.lax.scan` of `jax.vmap(env.step)`):
+
+    env = make("hopper")                     # or make("hopper", episode_length=20, ls_iterations=8)
+    state = env.reset(key)                   # EnvState(inner, obs [obs_size], steps, key)
+    state, res = env.step(state, action)     # action in [-1, 1]^action_size (clipped by the caller)
+    res.reward, res.terminated, res.truncated, res.final_obs
+
+Conventions (SPEC sections 7 and 8):
+- Time limit and auto-reset are implemented here, not with brax's EpisodeWrapper /
+  AutoResetWrapper (the latter restores a cached first state, so every episode of one env would
+  start identically). Every episode starts from a freshly sampled initial state: each step splits
+  `state.key`, and the fresh sub-key seeds the reset used if the episode just ended.
+- `terminated`: the MDP ended (fell over); GAE bootstraps 0. `truncated`: the time limit was hit
+  and the step did NOT terminate; GAE bootstraps V(final_obs). `final_obs` is the true next
+  observation before any reset; `state.obs` is the observation the policy sees next (the reset
+  one when the episode ended).
+- Exactly one reset is computed per step (selected by `jnp.where`, not `lax.cond`: under vmap
+  both branches run anyway, and a select keeps the step free of device-host syncs on GPU).
+- Limits: Reacher 50 steps (as gym), all others 1000; `episode_length=` overrides.
+- Swimmer: brax's `Swimmer` class only allows the `generalized` backend, so `MJXSwimmer` rebuilds
+  it on `brax.envs.base.PipelineEnv` with `backend="mjx"` from brax's shipped `swimmer.xml`, with
+  brax's reward (forward x-velocity - 1e-4 |a|^2) and observation (qpos[2:], qvel: 8 numbers).
+- Solver options: `make(name, solver_iterations=k, ls_iterations=m)` replace the MJX model's
+  `opt.iterations` / `opt.ls_iterations`; the default (None) leaves brax's settings unchanged
+  (brax's MJX models keep MuJoCo's `ls_iterations=50`, the XML's `solver_maxls` never reaches MJX).
+- `point_mass` (TOY_NAMES) is a tiny pure-JAX task with the same interface, for fast CPU tests.
+"""
+
+from __future__ import annotations
+
+from typing import Any, NamedTuple
+
+import jax
+import jax.numpy as jnp
+from flax import struct
+
+NAMES = (
+    "halfcheetah",
+    "hopper",
+    "inverted_double_pendulum",
+    "inverted_pendulum",
+    "reacher",
+    "swimmer",
+    "walker2d",
+)
+TOY_NAMES = ("point_mass",)
+
+# SPEC section 8: gym's limits; Reacher-v2 has 50, the others 1000.
+DEFAULT_EPISODE_LENGTH = {name: 1000 for name in NAMES}
+DEFAULT_EPISODE_LENGTH["reacher"] = 50
+DEFAULT_EPISODE_LENGTH["point_mass"] = 50
+
+
+@struct.dataclass
+class EnvState:
+    """State of ONE environment (vmap outside).
+
+    inner: the task's own state (a brax `State` for MJX tasks, `PointMassState` for the toy).
+    obs: [obs_size] observation to act on (after auto-reset if the last step ended an episode).
+    steps: int32 steps taken in the current episode.
+    key: PRNG key from which the next reset is drawn.
+    """
+
+    inner: Any
+    obs: jax.Array
+    steps: jax.Array
+    key: jax.Array
+
+
+class StepResult(NamedTuple):
+    """Outcome of one step. reward is the raw env reward (float32 scalar)."""
+
+    reward: jax.Array
+    terminated: jax.Array  # bool: MDP ended, bootstrap 0
+    truncated: jax.Array  # bool: time limit hit and not terminated, bootstrap V(final_obs)
+    final_obs: jax.Array  # [obs_size] true next observation, before any reset
+
+
+def _select(pred, on_true, on_false):
+    """Tree-wise `where` with a scalar predicate (one env; vmap outside)."""
+    return jax.tree_util.tree_map(lambda a, b: jnp.where(pred, a, b), on_true, on_false)
+
+
+class Env:
+    """A task with a time limit and auto-reset; pure methods, safe under jit/vmap/scan.
+
+    Subclasses implement `_reset_inner(key) -> (inner, obs)` and
+    `_step_inner(inner, action) -> (inner, obs, reward, terminated)`.
+    Instances are plain Python objects hashed by identity, so they can be static arguments.
+    """
+
+    name: str
+    observation_size: int
+    action_size: int
+    episode_length: int
+
+    def _reset_inner(self, key):
+        raise NotImplementedError
+
+    def _step_inner(self, inner, action):
+        raise NotImplementedError
+
+    def reset(self, key: jax.Array) -> EnvState:
+        next_key, reset_key = jax.random.split(key)
+        inner, obs = self._reset_inner(reset_key)
+        return EnvState(inner=inner, obs=obs, steps=jnp.zeros((), jnp.int32), key=next_key)
+
+    def step(self, state: EnvState, action: jax.Array) -> tuple[EnvState, StepResult]:
+        inner, obs, reward, terminated = self._step_inner(state.inner, action)
+        steps = state.steps + 1
+        terminated = jnp.asarray(terminated, bool)
+        truncated = jnp.logical_and(steps >= self.episode_length, jnp.logical_not(terminated))
+        done = jnp.logical_or(terminated, truncated)
+        # A fresh key every step: the reset drawn here is used only if the episode ended.
+        next_key, reset_key = jax.random.split(state.key)
+        reset_inner, reset_obs = self._reset_inner(reset_key)
+        new_state = EnvState(
+            inner=_select(done, reset_inner, inner),
+            obs=jnp.where(done, reset_obs, obs),
+            steps=jnp.where(done, jnp.zeros_like(steps), steps),
+            key=next_key,
+        )
+        result = StepResult(
+            reward=jnp.asarray(reward, jnp.float32),
+            terminated=terminated,
+            truncated=truncated,
+            final_obs=obs,
+        )
+        return new_state, result
+
+    def __repr__(self):
+        return (
+            f"{type(self).__name__}(name={self.name!r}, obs={self.observation_size}, "
+            f"act={self.action_size}, episode_length={self.episode_length})"
+        )
+
+
+# --------------------------------------------------------------------------- MJX (brax) tasks
+
+
+def _mjx_swimmer_class():
+    """Build the MJX swimmer class lazily so importing this module does not import brax."""
+    from brax.envs.base import PipelineEnv, State
+    from brax.io import mjcf
+    from etils import epath
+
+    class MJXSwimmer(PipelineEnv):
+        """brax's swimmer.xml on the MJX pipeline; reward and obs as brax's (generalized) Swimmer.
+
+        reward = forward_reward_weight * dx/dt - ctrl_cost_weight * |a|^2, dt = 4 x 0.01 s;
+        obs = [qpos[2:] (3 angles), qvel (5)]; reset adds U(-0.1, 0.1) to qpos and qvel.
+        """
+
+        def __init__(
+            self,
+            forward_reward_weight=1.0,
+            ctrl_cost_weight=1e-4,
+            reset_noise_scale=0.1,
+            n_frames=4,
+            **kwargs,
+        ):
+            path = epath.resource_path("brax") / "envs/assets/swimmer.xml"
+            super().__init__(sys=mjcf.load(path), backend="mjx", n_frames=n_frames, **kwargs)
+            self._forward_reward_weight = forward_reward_weight
+            self._ctrl_cost_weight = ctrl_cost_weight
+            self._reset_noise_scale = reset_noise_scale
+
+        def _noise(self, key, n):
+            s = self._reset_noise_scale
+            return jax.random.uniform(key, (n,), minval=-s, maxval=s)
+
+        def reset(self, rng):
+            _, k1, k2 = jax.random.split(rng, 3)
+            q = self.sys.init_q + self._noise(k1, self.sys.q_size())
+            qd = self._noise(k2, self.sys.qd_size())
+            ps = self.pipeline_init(q, qd)
+            zero = jnp.zeros(())
+            metrics = {"reward_fwd": zero, "reward_ctrl": zero, "x_velocity": zero}
+            return State(ps, self._obs(ps), zero, zero, metrics)
+
+        def step(self, state, action):
+            ps0 = state.pipeline_state
+            ps = self.pipeline_step(ps0, action)
+            x_velocity = (ps.q[0] - ps0.q[0]) / self.dt
+            fwd = self._forward_reward_weight * x_velocity
+            ctrl = self._ctrl_cost_weight * jnp.sum(jnp.square(action))
+            metrics = {"reward_fwd": fwd, "reward_ctrl": -ctrl, "x_velocity": x_velocity}
+            return state.replace(
+                pipeline_state=ps, obs=self._obs(ps), reward=fwd - ctrl, metrics=metrics
+            )
+
+        def _obs(self, ps):
+            return jnp.concatenate([ps.q[2:], ps.qd])
+
+    return MJXSwimmer
+
+
+def _set_solver_options(brax_env, solver_iterations, ls_iterations):
+    """Replace the MJX model's opt.iterations / opt.ls_iterations (None keeps brax's value)."""
+    changes = {}
+    if solver_iterations is not None:
+        changes["iterations"] = int(solver_iterations)
+    if ls_iterations is not None:
+        changes["ls_iterations"] = int(ls_iterations)
+    if changes:
+        sys = brax_env.sys
+        brax_env.sys = sys.replace(opt=sys.opt.replace(**changes))
+
+
+class BraxEnv(Env):
+    """A brax PipelineEnv (MJX backend) with our own time limit and fresh-key auto-reset."""
+
+    def __init__(self, name, brax_env, episode_length):
+        self.name = name
+        self.brax_env = brax_env
+        self.episode_length = int(episode_length)
+        self.action_size = int(brax_env.action_size)
+        # eval_shape: brax's observation_size runs an eager (slow, un-jitted) MJX reset.
+        shape = jax.eval_shape(brax_env.reset, jax.random.PRNGKey(0)).obs.shape
+        self.observation_size = int(shape[-1])
+
+    @property
+    def sys(self):
+        """The brax System (an mjx.Model); `sys.opt` holds the solver options."""
+        return self.brax_env.sys
+
+    def _reset_inner(self, key):
+        inner = self.brax_env.reset(key)
+        inner = inner.replace(reward=jnp.zeros((), jnp.float32), done=jnp.zeros((), jnp.float32))
+        return inner, inner.obs
+
+    def _step_inner(self, inner, action):
+        # brax envs update `state.metrics` in place; copy so the caller's state is untouched.
+        inner = inner.replace(metrics=dict(inner.metrics), info=dict(inner.info))
+        out = self.brax_env.step(inner, action)
+        reward = jnp.asarray(out.reward, jnp.float32)
+        done = jnp.asarray(out.done, jnp.float32)
+        out = out.replace(reward=reward, done=done)
+        return out, out.obs, reward, done > 0.5
+
+
+# --------------------------------------------------------------------------- toy task
+
+
+@struct.dataclass
+class PointMassState:
+    pos: jax.Array  # [2]
+
+
+class PointMass(Env):
+    """2-D point mass that must move to and stay at the origin (pure JAX, compiles in ms).
+
+    obs = pos [2]; action [2] in [-1, 1]; pos' = pos + speed * a; start pos ~ U(-1, 1)^2;
+    reward = -|pos'| - action_cost * |a|^2. No termination unless `terminate_distance` is set
+    (then the episode terminates when |pos'| > terminate_distance). The optimal policy is
+    a = clip(-pos / speed, -1, 1) (return ~ -5 over 50 steps; uniform random actions ~ -45).
+    """
+
+    def __init__(
+        self, episode_length=50, speed=0.1, action_cost=0.01, terminate_distance=None
+    ):
+        self.name = "point_mass"
+        self.observation_size = 2
+        self.action_size = 2
+        self.episode_length = int(episode_length)
+        self.speed = float(speed)
+        self.action_cost = float(action_cost)
+        self.terminate_distance = terminate_distance
+
+    def _reset_inner(self, key):
+        pos = jax.random.uniform(key, (2,), minval=-1.0, maxval=1.0)
+        return PointMassState(pos=pos), pos
+
+    def _step_inner(self, inner, action):
+        pos = inner.pos + self.speed * action
+        dist = jnp.sqrt(jnp.sum(jnp.square(pos)) + 1e-12)
+        reward = -dist - self.action_cost * jnp.sum(jnp.square(action))
+        if self.terminate_distance is None:
+            terminated = jnp.zeros((), bool)
+        else:
+            terminated = dist > self.terminate_distance
+        return PointMassState(pos=pos), pos, reward, terminated
+
+
+# --------------------------------------------------------------------------- registry
+
+
+def make(
+    name: str,
+    episode_length: int | None = None,
+    solver_iterations: int | None = None,
+    ls_iterations: int | None = None,
+    **options,
+) -> Env:
+    """Build a task by name (NAMES or TOY_NAMES).
+
+    episode_length: time limit (default: 50 for reacher and point_mass, 1000 otherwise).
+    solver_iterations / ls_iterations: MJX `opt.iterations` / `opt.ls_iterations`
+      (None = brax's unchanged settings); an error for the toy.
+    options: passed to the brax environment's constructor (e.g. reset_noise_scale) or to
+      `PointMass` (speed, action_cost, terminate_distance).
+    """
+    if name not in NAMES and name not in TOY_NAMES:
+        raise ValueError(f"unknown environment {name!r}; known: NAMES={NAMES}, TOY_NAMES={TOY_NAMES}")
+    length = DEFAULT_EPISODE_LENGTH[name] if episode_length is None else int(episode_length)
+    if length < 1:
+        raise ValueError(f"episode_length must be >= 1, got {length}")
+    if name == "point_mass":
+        if solver_iterations is not None or ls_iterations is not None:
+            raise ValueError("point_mass has no physics solver options")
+        return PointMass(episode_length=length, **options)
+    if name == "swimmer":
+        brax_env = _mjx_swimmer_class()(**options)
+    else:
+        from brax import envs as brax_envs
+
+        brax_env = brax_envs.get_environment(name, backend="mjx", **options)
+    _set_solver_options(brax_env, solver_iterations, ls_iterations)
+    return BraxEnv(name, brax_env, length)
