@@ -68,6 +68,12 @@ def conjugate_gradient(matvec: Callable[[PyTree], PyTree], b: PyTree, iters: int
   b and x are pytrees of the same structure.
   """
   b = jax.tree_util.tree_map(jnp.asarray, b)
+  out = jax.eval_shape(matvec, b)  # trace-time only
+  if (jax.tree_util.tree_structure(out) != jax.tree_util.tree_structure(b)
+      or any(o.shape != x.shape for o, x in zip(jax.tree_util.tree_leaves(out), jax.tree_util.tree_leaves(b)))):
+    raise ValueError("conjugate_gradient: matvec must map b to a pytree of b's structure and shapes; "
+                     f"b has shapes {jax.tree_util.tree_map(jnp.shape, b)}, "
+                     f"matvec(b) has {jax.tree_util.tree_map(lambda o: o.shape, out)}.")
   init = CGState(x=otu.tree_zeros_like(b), r=b, p=b, rs=otu.tree_vdot(b, b))
   body = lambda i, s: _cg_body(matvec, i, s)  # noqa: E731
   return jax.lax.fori_loop(0, iters, body, init).x
@@ -97,6 +103,7 @@ def trust_region_step(g: PyTree, s: PyTree, Hs: PyTree, delta: chex.Numeric) -> 
     g: surrogate gradient; s: CG solution of (H + damping) s = g; Hs: H s (callers pass the damped
       product, as baselines' trpo_mpi does); delta: trust-region size (traced scalar).
   """
+  chex.assert_trees_all_equal_shapes(g, s, Hs, custom_message="trust_region_step: g, s, Hs differ")
   shs = otu.tree_vdot(s, Hs)
   ok = (shs > 1e-30) & jnp.isfinite(shs) & (otu.tree_vdot(g, s) > 0)
   scale = jnp.where(ok, jnp.sqrt(2.0 * delta / jnp.where(ok, shs, 1.0)), 0.0)
@@ -114,6 +121,8 @@ def backtracking_line_search(surrogate_fn: Callable[[PyTree], chex.Array],
   delta`` (both finite) is selected; if none qualifies params_old is kept.
   Returns ``(params, LineSearchInfo)``.
   """
+  chex.assert_trees_all_equal_shapes(params_old, full_step,
+                                     custom_message="backtracking_line_search: params vs full_step")
   fractions = 0.5 ** jnp.arange(num_steps, dtype=jnp.result_type(*jax.tree_util.tree_leaves(full_step), float))
 
   def candidate(frac):
