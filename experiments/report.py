@@ -315,8 +315,10 @@ def plot_metric(data, metric: str, path: str, ylabel: str, title: str) -> str | 
     colors = {lab: cmap(i % cmap.N) for i, lab in enumerate(labels)}
     ncols = min(len(tasks), 4 if len(tasks) != 6 else 3)
     nrows = math.ceil(len(tasks) / ncols)
-    fig, axes = plt.subplots(nrows, ncols, figsize=(4.6 * ncols, 3.5 * nrows + 0.4 + 0.25 * math.ceil(len(labels) / 3)),
-                             squeeze=False)
+    width = max(4.6 * ncols, 9.0)
+    legend_cols = max(1, min(3, int(width // 3.2)))
+    legend_h = 0.25 * math.ceil(len(labels) / legend_cols) + 0.2
+    fig, axes = plt.subplots(nrows, ncols, figsize=(width, 3.5 * nrows + 0.6 + legend_h), squeeze=False)
     n_seeds = set()
     for i, (ax, task) in enumerate(zip(axes.flat, tasks)):
         for g in (g for g in data["groups"] if g["task"] == task):
@@ -325,8 +327,12 @@ def plot_metric(data, metric: str, path: str, ylabel: str, title: str) -> str | 
             for c, lab in enumerate(g["labels"]):
                 x, m, s, n = curve(g, c, metric)
                 n_seeds.add(n)
-                ax.plot(x, m, color=colors[lab], label=lab, lw=1.5)
+                bad = int(g["nan"][c].sum())
+                note = "" if not bad else (" (NaN: not drawn)" if bad == n else f" ({bad}/{n} seeds NaN)")
+                ax.plot(x, m, color=colors[lab], label=lab + note, lw=1.5,
+                        marker="o" if len(x) <= 30 else None, ms=3)  # short runs: show the points
                 ax.fill_between(x, m - s, m + s, color=colors[lab], alpha=0.2, lw=0)
+        ax.set_xlim(left=0)
         ax.set_title(task_name(task))
         ax.set_xlabel("environment steps")
         if i % ncols == 0:  # same quantity in every panel: label the first column only
@@ -344,8 +350,7 @@ def plot_metric(data, metric: str, path: str, ylabel: str, title: str) -> str | 
     seeds_txt = "/".join(map(str, sorted(n_seeds)))
     fig.suptitle(f"{title}{' (' + data['preset'] + ')' if data['preset'] else ''}: mean over {seeds_txt} seeds, "
                  f"shaded ± 1 std", fontsize=13)
-    fig.legend(handles, labs, loc="lower center", ncol=min(3, len(labs)), frameon=False, fontsize=10)
-    legend_h = 0.25 * math.ceil(len(labs) / 3) + 0.2
+    fig.legend(handles, labs, loc="lower center", ncol=min(legend_cols, len(labs)), frameon=False, fontsize=10)
     fig.tight_layout(rect=(0, legend_h / fig.get_figheight(), 1, 0.95))
     os.makedirs(os.path.dirname(path), exist_ok=True)
     tmp = path + ".tmp.png"

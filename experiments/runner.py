@@ -18,6 +18,7 @@ import math
 import os
 import sys
 import time
+import warnings
 from typing import Any
 
 import jax
@@ -150,42 +151,45 @@ def run_job(spec: SweepSpec, task: str, group, part_path: str, progress: Progres
                       metadata={"task": task, "group": group.name, "algo": group.algo,
                                 "static": static.to_dict(), "points": files.jsonable(group.points),
                                 "seeds": spec.seeds})
-    n_total = static.num_iterations
-    done, chunks = 0, {k: [] for k in names}
-    last = ck.latest_step()
-    if last is not None:
-        target = {"state": states, "metrics": {k: np.zeros((C, S, last), np.float32) for k in names}}
-        done, restored = ck.restore(target, last)
-        states = restored["state"]
-        for k in names:
-            chunks[k].append(restored["metrics"][k])
-        progress.say(f"[{tag}] resumed from checkpoint at iteration {done}/{n_total}")
+    try:
+        n_total = static.num_iterations
+        done, chunks = 0, {k: [] for k in names}
+        last = ck.latest_step()
+        if last is not None:
+            target = {"state": states, "metrics": {k: np.zeros((C, S, last), np.float32) for k in names}}
+            done, restored = ck.restore(target, last)
+            states = restored["state"]
+            for k in names:
+                chunks[k].append(restored["metrics"][k])
+            progress.say(f"[{tag}] resumed from checkpoint at iteration {done}/{n_total}")
 
-    chunk = spec.checkpoint_every or _auto_chunk(n_total)
-    compiled: dict[int, Any] = {}
-    compile_s, run_s, run_iters = 0.0, 0.0, 0
-    nan_seen = (chunks["nan"][0][:, :, -1] > 0) if done else np.zeros((C, S), bool)
-    while done < n_total:
-        n = min(chunk, n_total - done)
-        if n not in compiled:
+        chunk = spec.checkpoint_every or _auto_chunk(n_total)
+        compiled: dict[int, Any] = {}
+        compile_s, run_s, run_iters = 0.0, 0.0, 0
+        nan_seen = (chunks["nan"][0][:, :, -1] > 0) if done else np.zeros((C, S), bool)
+        while done < n_total:
+            n = min(chunk, n_total - done)
+            if n not in compiled:
+                t0 = time.perf_counter()
+                compiled[n] = run.lower(states, hps, n).compile()
+                dt = time.perf_counter() - t0
+                compile_s += dt
+                progress.say(f"[{tag}] compiled a chunk of {n} iterations for {C} config(s) x {S} seed(s) in {dt:.1f} s")
             t0 = time.perf_counter()
-            compiled[n] = run.lower(states, hps, n).compile()
+            states, m = compiled[n](states, hps)
+            m = jax.device_get(m)
             dt = time.perf_counter() - t0
-            compile_s += dt
-            progress.say(f"[{tag}] compiled a chunk of {n} iterations for {C} config(s) x {S} seed(s) in {dt:.1f} s")
-        t0 = time.perf_counter()
-        states, m = compiled[n](states, hps)
-        m = jax.device_get(m)
-        dt = time.perf_counter() - t0
-        run_s, run_iters = run_s + dt, run_iters + n
-        for k in names:
-            chunks[k].append(np.asarray(m[k], np.float32))
-        done += n
-        ck.save(done, {"state": states, "metrics": {k: np.concatenate(chunks[k], axis=2) for k in names}})
-        _report_chunk(progress, tag, static, group, spec, m, done, n_total, run_s, run_iters, C, S, nan_seen)
-        stop["chunks"] += 1
-        if stop["limit"] is not None and stop["chunks"] >= stop["limit"]:
-            raise KeyboardInterrupt(f"{STOP_ENV}={stop['limit']}")
+            run_s, run_iters = run_s + dt, run_iters + n
+            for k in names:
+                chunks[k].append(np.asarray(m[k], np.float32))
+            done += n
+            ck.save(done, {"state": states, "metrics": {k: np.concatenate(chunks[k], axis=2) for k in names}})
+            _report_chunk(progress, tag, static, group, spec, m, done, n_total, run_s, run_iters, C, S, nan_seen)
+            stop["chunks"] += 1
+            if stop["limit"] is not None and stop["chunks"] >= stop["limit"]:
+                raise KeyboardInterrupt(f"{STOP_ENV}={stop['limit']}")
+    finally:
+        ck.close()
     metrics = {k: np.concatenate(chunks[k], axis=2) for k in names}
 
     evaluate = make_evaluate(static, trainer.env)
@@ -206,7 +210,8 @@ def run_job(spec: SweepSpec, task: str, group, part_path: str, progress: Progres
 
 def _report_chunk(progress, tag, static, group, spec, m, done, n_total, run_s, run_iters, C, S, nan_seen):
     ret = np.asarray(m["episode_return"])  # [C, S, n]
-    with np.errstate(all="ignore"):
+    with warnings.catch_warnings():  # all-NaN slices (no episode finished yet) are expected
+        warnings.simplefilter("ignore", RuntimeWarning)
         latest = [np.nanmean(ret[c][:, -max(1, ret.shape[2] // 2):]) for c in range(C)]
     nan = np.asarray(m["nan"])[:, :, -1] > 0
     for c, s in zip(*np.nonzero(nan & ~nan_seen)):

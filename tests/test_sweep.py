@@ -12,6 +12,21 @@ import pytest
 from experiments import presets, report, sweep
 from experiments.files import load_npz
 
+@pytest.fixture(autouse=True, scope="module")
+def _compilation_cache(tmp_path_factory):
+    """Reuse compiled programs between the sweeps of this module (each builds a fresh trainer)."""
+    import jax
+    names = ("jax_compilation_cache_dir", "jax_persistent_cache_min_compile_time_secs",
+             "jax_persistent_cache_min_entry_size_bytes")
+    old = {n: getattr(jax.config, n) for n in names}
+    jax.config.update("jax_compilation_cache_dir", str(tmp_path_factory.mktemp("jax_cache")))
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
+    jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
+    yield
+    for n, v in old.items():
+        jax.config.update(n, v)
+
+
 # a tiny MMPO problem on the toy task: 4 iterations of 128 steps, 2 epochs of 4 minibatches
 TINY = ["env=point_mass", "total_steps=512", "steps_per_iter=128", "num_envs=8", "minibatch_size=32",
         "epochs=2", "eval_episodes=2", "checkpoint_every=2", "progress=on"]
@@ -122,25 +137,26 @@ def _run(tmp_path, name, extra=(), env=None, monkeypatch=None):
 
 
 def test_tiny_sweep_files_report_resume_and_nan(tmp_path, monkeypatch, capsys):
-    # a two-point grid; lr=0.99 diverges (NaN) within a few iterations, the other point must not care
-    grid = ["lr=3e-4,0.99"]
+    # a two-point f-PPO grid: alpha=5 with lr=0.99 really diverges (NaN in the first iteration on the
+    # toy task); the other point must keep its results
+    grid = ["algo=fppo", "alpha=5", "lr=3e-4,0.99"]
     full, code = _run(tmp_path, "full", grid)
     assert code == 0
     files = _listing(full)
     for f in ("config.json", "metrics.npz", "results.json", "summary.md", "summary.csv", "normalized.csv",
               "plots/returns.png", "plots/entropy.png", "plots/kl.png"):
         assert f in files, (f, files)
-    assert any(f.startswith("checkpoints/point_mass__mmpo/") for f in files)
+    assert any(f.startswith("checkpoints/point_mass__fppo/") for f in files)
     m = load_npz(os.path.join(full, "metrics.npz"))
-    assert m["point_mass/mmpo/episode_return"].shape == (2, 2, 4)
+    assert m["point_mass/fppo/episode_return"].shape == (2, 2, 4)
     res = json.load(open(os.path.join(full, "results.json")))
     (g,) = res["groups"]
     nan = np.array(g["nan"])
     assert not nan[0].any(), "the sane point must stay finite"
-    assert nan[1].all(), "lr=0.99 should diverge on the toy task"
+    assert nan[1].all(), "alpha=5, lr=0.99 should diverge on the toy task"
     assert all(v is not None for v in g["sampled"][0])
     out = capsys.readouterr().out
-    assert "NaN in 'MMPO (eps=0.015, lr=0.99)'" in out
+    assert "NaN in 'f-PPO (alpha=5, lr=0.99)' seed 0" in out
     md = open(os.path.join(full, "summary.md")).read()
     assert "NaN: seed" in md and "lr=0.99" in md.split("## Non-finite runs")[1]
 
