@@ -32,6 +32,12 @@ class PPOKLExtra(NamedTuple):
     beta_kl: jax.Array  # adaptive penalty coefficient
 
 
+def _global_norm(tree) -> jax.Array:
+    """Global L2 norm of a pytree (optax.tree.norm where present; older optax: global_norm)."""
+    tree_ns = getattr(optax, "tree", None)
+    return tree_ns.norm(tree) if tree_ns is not None and hasattr(tree_ns, "norm") else optax.global_norm(tree)
+
+
 def clipped_value_loss(values, value_old, returns, clip):
     """baselines ppo2's value loss 0.5 * mean(max((V-R)^2, (V_old + clip(V - V_old) - R)^2)); [B] -> ()."""
     v_clipped = value_old + jnp.clip(values - value_old, -clip, clip)
@@ -66,7 +72,7 @@ def make(static, nets: Networks, adaptive_kl: bool = False) -> base.Algorithm:
         beta_kl = state.extra.beta_kl if adaptive_kl else None
         params = (state.policy, state.value)
         (_, info), g = jax.value_and_grad(loss_fn, has_aux=True)(params, mb, hp, clip, beta_kl)
-        g_norm = optax.global_norm(g)
+        g_norm = _global_norm(g)
         g = jax.tree.map(lambda x: x * jnp.minimum(1.0, hp.max_grad_norm / (g_norm + 1e-6)), g)
         (policy, value), adam_state = base.adam_step(params, g, state.opt.adam, lr)
         info["grad_norm"] = g_norm

@@ -1,0 +1,116 @@
+"""Training loop: vmap over seeds and grids equals separate runs, one compile per grid, every
+algorithm on 1 and N environments, chunked runs equal one run."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from mmpo_jax import config
+from mmpo_jax.config import ALGOS
+from mmpo_jax.train import make_train, make_trainer
+
+# vmapped and unvmapped programs batch their matmuls differently; after a few iterations of
+# training the float32 results agree to about 1e-5 relative. We allow 1e-3 relative / 1e-4 absolute.
+RTOL, ATOL = 1e-3, 1e-4
+COMPARED = ("episode_return", "entropy", "kl", "loss_value")
+
+
+def toy_static(algo="mmpo", **kw):
+    base = dict(num_envs=8, steps_per_iter=256, minibatch_size=64, epochs=2, total_steps=3 * 256,
+                value_minibatch=64, value_epochs=2)
+    base.update(kw)
+    return config.default_static(algo, "point_mass", **base)
+
+
+def stack(trees):
+    return jax.tree.map(lambda *x: jnp.stack(x), *trees)
+
+
+def assert_metrics_close(a, b, keys=COMPARED):
+    for k in keys:
+        if k in a:
+            np.testing.assert_allclose(np.asarray(a[k]), np.asarray(b[k]), rtol=RTOL, atol=ATOL, err_msg=k)
+
+
+def test_vmap_over_seeds_equals_separate_runs():
+    static = toy_static()
+    train = jax.jit(make_train(static))
+    hp = config.default_hparams("mmpo").as_arrays()
+    keys = jax.random.split(jax.random.PRNGKey(0), 3)
+    _, batched = jax.jit(jax.vmap(make_train(static), (None, 0)))(hp, keys)
+    for i in range(3):
+        _, single = train(hp, keys[i])
+        assert_metrics_close(jax.tree.map(lambda x: x[i], batched), single)
+    # and the seeds really differ
+    assert not np.allclose(batched["entropy"][0], batched["entropy"][1]) or not np.allclose(
+        batched["loss_value"][0], batched["loss_value"][1])
+
+
+def test_vmap_over_grid_equals_separate_runs_and_compiles_once():
+    static = toy_static()
+    traces = []
+    train = make_train(static)
+
+    def counted(hp, key):
+        traces.append(1)
+        return train(hp, key)
+
+    grid_fn = jax.jit(jax.vmap(jax.vmap(counted, (None, 0)), (0, None)))
+    hps = [config.default_hparams("mmpo", eps=e).as_arrays() for e in (1e-5, 0.05)]
+    keys = jax.random.split(jax.random.PRNGKey(1), 2)
+    _, grid = grid_fn(stack(hps), keys)
+    assert len(traces) == 1
+    # a different grid of the same shape reuses the compiled program
+    grid_fn(stack([config.default_hparams("mmpo", eps=e, beta=-0.01).as_arrays() for e in (0.01, 0.02)]), keys)
+    assert len(traces) == 1
+    single_fn = jax.jit(jax.vmap(train, (None, 0)))
+    for i, hp in enumerate(hps):
+        _, sep = single_fn(hp, keys)
+        assert_metrics_close(jax.tree.map(lambda x: x[i], grid), sep)
+    # the two eps values give different training
+    assert not np.allclose(grid["kl"][0], grid["kl"][1])
+
+
+def test_chunked_run_equals_one_run():
+    static = toy_static(total_steps=4 * 256)
+    t = make_trainer(static)
+    hp = config.default_hparams("mmpo").as_arrays()
+    run = jax.jit(t.run, static_argnums=2)
+    s0 = t.init(hp, jax.random.PRNGKey(2))
+    s_full, m_full = run(s0, hp, 4)
+    s_a, m_a = run(s0, hp, 1)
+    s_b, m_b = run(s_a, hp, 3)
+    joined = jax.tree.map(lambda a, b: jnp.concatenate([a, b]), m_a, m_b)
+    for k in m_full:
+        np.testing.assert_array_equal(np.asarray(m_full[k]), np.asarray(joined[k]), err_msg=k)
+    assert int(s_b.iteration) == 4
+    chex_equal = jax.tree.map(lambda a, b: bool(jnp.array_equal(a, b, equal_nan=True)), s_full, s_b)
+    assert all(jax.tree.leaves(chex_equal))
+
+
+@pytest.mark.parametrize("algo", ALGOS)
+@pytest.mark.parametrize("num_envs", [1, 8])
+def test_every_algorithm_runs_on_one_and_many_envs(algo, num_envs):
+    static = toy_static(algo, num_envs=num_envs, total_steps=2 * 256)
+    state, metrics = jax.jit(make_train(static))(config.default_hparams(algo).as_arrays(), jax.random.PRNGKey(3))
+    assert metrics["env_steps"].shape == (2,)
+    np.testing.assert_array_equal(np.asarray(metrics["env_steps"]), [256.0, 512.0])
+    assert float(metrics["nan"][-1]) == 0.0
+    for k in ("entropy", "kl", "loss_value"):
+        assert np.all(np.isfinite(np.asarray(metrics[k]))), k
+    assert state.collector.env.obs.shape[0] == num_envs
+    assert int(state.iteration) == 2
+
+
+def test_invalid_static_config_is_rejected():
+    with pytest.raises(config.ConfigError, match="minibatch_size=100"):
+        toy_static(minibatch_size=100)
+    with pytest.raises(config.ConfigError, match="num_envs=7"):
+        toy_static(num_envs=7)
+    with pytest.raises(config.ConfigError, match="unknown task 'nope'.*halfcheetah"):
+        config.default_static("mmpo", "nope")
+    with pytest.raises(config.ConfigError, match="unknown algo 'sac'"):
+        config.default_static("sac", "hopper")
+    with pytest.raises(config.ConfigError, match="eps=-1"):
+        config.default_hparams("mmpo", eps=-1)
