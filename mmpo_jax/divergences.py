@@ -186,7 +186,8 @@ def gaussian_alpha_divergence(mean_p, log_std_p, mean_q, log_std_q, alpha) -> ch
   ``r = log(s_q^2 / s_p^2)``, ``s_mix^2 = a s_q^2 + (1 - a) s_p^2``. Then
   ``D_a = -K expm1(a (1 - a) K) / (a (1 - a) K)`` with ``K = sum_i K_i``: every factor is finite at
   a = 0 (KL(q||p)) and a = 1 (KL(p||q)), so alpha may be traced and sit anywhere.
-  The integral diverges (returns +inf) when ``a / s_p^2 + (1 - a) / s_q^2 <= 0`` in some dimension.
+  The integral diverges (returns +inf) when ``a / s_p^2 + (1 - a) / s_q^2 <= 0`` in some dimension;
+  +inf (with zero gradient) is also returned where ``prod_i I_i > e^80`` (float32 overflow).
   Uses ``D_a(p||q) = D_{1-a}(q||p)`` to keep the effective alpha <= 1/2.
 
   Shapes: means/log_stds broadcast to [..., A]; alpha a scalar; returns [...].
@@ -207,8 +208,13 @@ def gaussian_alpha_divergence(mean_p, log_std_p, mean_q, log_std_q, alpha) -> ch
   mean_term = -0.5 * jnp.square(mean_p - mean_q) * jnp.exp(-2.0 * log_std_p) / mix_rel_safe
   k_i = mean_term + 0.5 * _log_var_gap(b, r_safe)
   k_tot = jnp.sum(jnp.broadcast_to(k_i, shape), axis=-1)
-  div = -k_tot * _expm1_over_x(alpha * (1.0 - alpha) * k_tot)
-  any_div = jnp.any(jnp.broadcast_to(diverges, shape), axis=-1)
+  log_integral = alpha * (1.0 - alpha) * k_tot
+  # exp(log_integral) beyond ~e^80 overflows (float32) in value or gradient: report +inf with a
+  # zero gradient rather than a NaN gradient.
+  overflow = log_integral > _LOG_CLIP - 5.0
+  k_safe = jnp.where(overflow, 0.0, k_tot)
+  div = -k_safe * _expm1_over_x(alpha * (1.0 - alpha) * k_safe)
+  any_div = jnp.any(jnp.broadcast_to(diverges, shape), axis=-1) | overflow
   return jnp.where(any_div, jnp.inf, div)
 
 

@@ -64,7 +64,7 @@ def test_cg_zero_residual_is_not_nan():
 
 def test_cg_vmap_over_problems():
   keys = jax.random.split(jax.random.PRNGKey(7), 4)
-  mats = jax.vmap(lambda k: random_spd(k, 6))(keys)
+  mats = jax.jit(jax.vmap(lambda k: random_spd(k, 6)))(keys)
   bs = jax.random.normal(jax.random.PRNGKey(8), (4, 6))
   xs = jax.jit(jax.vmap(lambda a, b: trpo.conjugate_gradient(lambda v: a @ v, b, 10)))(mats, bs)
   np.testing.assert_allclose(xs, jnp.linalg.solve(mats, bs[..., None])[..., 0], rtol=1e-3, atol=1e-4)
@@ -275,9 +275,9 @@ def test_trust_region_update_alpha_divergence_and_vmap_over_delta():
   # larger trust region, larger (accepted) first-order gain
   gains = np.asarray(info.expected_improvement)
   assert gains[0] < gains[1] < gains[2]
-  # batched result equals the unbatched one
-  new1, _ = jax.jit(update)(deltas[1], alphas[1])
-  for a, b in zip(jax.tree_util.tree_leaves(new), jax.tree_util.tree_leaves(new1)):
+  # alpha = 1 row equals the plain-KL TRPO step of the same problem (alpha-div at 1 is KL)
+  new_kl, _ = jax.jit(lambda dl: trpo.trust_region_update(surrogate, mean_kl_from(p_old), p_old, dl))(deltas[1])
+  for a, b in zip(jax.tree_util.tree_leaves(new), jax.tree_util.tree_leaves(new_kl)):
     np.testing.assert_allclose(a[1], b, rtol=1e-3, atol=1e-6)
 
 
