@@ -16,6 +16,7 @@ as the metrics collected so far) and a JSON metadata dict that identifies the ru
 from __future__ import annotations
 
 import json
+import math
 import os
 from typing import Any
 
@@ -36,13 +37,22 @@ def _is_key(x: Any) -> bool:
     return hasattr(x, "dtype") and jnp.issubdtype(x.dtype, jax.dtypes.prng_key)
 
 
-def _to_storable(tree: Any) -> Any:
-    """Typed keys -> raw uint32 key data; everything else -> numpy (host) arrays."""
-    def conv(x):
+def _to_storable(tree: Any) -> dict[str, np.ndarray]:
+    """The tree as a flat dict leaf_00000.. -> numpy array (typed keys as raw key data).
+
+    Flat, index-named leaves keep orbax independent of the tree's node types and path spellings;
+    the paths themselves are checked through the metadata's "structure". Zero-size leaves (MJX
+    states hold some, e.g. `act` of a model without activations) are left out: orbax refuses them
+    and their value is fixed by their shape, which the target supplies on restore.
+    """
+    out = {}
+    for i, x in enumerate(jax.tree.leaves(tree)):
         if _is_key(x):
             x = jax.random.key_data(x)
-        return np.asarray(x)
-    return jax.tree.map(conv, tree)
+        x = np.asarray(x)
+        if x.size:
+            out[f"leaf_{i:05d}"] = x
+    return out
 
 
 def _describe(tree: Any) -> dict[str, str]:
@@ -143,7 +153,8 @@ class Checkpointer:
         d = _diff(_describe(target), meta.get("structure", {}), "leaf")
         if d:
             raise CheckpointError(f"checkpoint {where} does not match the train state's structure:\n{d}")
-        abstract = jax.tree.map(_abstract, target)
+        leaves, treedef = jax.tree.flatten(target)
+        abstract = {f"leaf_{i:05d}": a for i, a in enumerate(map(_abstract, leaves)) if math.prod(a.shape)}
         try:
             raw = mngr.restore(step, args=ocp.args.Composite(
                 state=ocp.args.StandardRestore(abstract)))["state"]
@@ -151,14 +162,16 @@ class Checkpointer:
             raise CheckpointError(f"checkpoint {where} is unreadable (corrupt or incomplete): "
                                   f"{type(e).__name__}: {e}") from e
 
-        def back(t, r):
+        def back(t, i):
+            key = f"leaf_{i:05d}"
+            r = raw[key] if key in raw else np.zeros(_abstract(t).shape, _abstract(t).dtype)
             if _is_key(t):
                 return jax.random.wrap_key_data(jnp.asarray(r), impl=jax.random.key_impl(t))
             if isinstance(t, np.ndarray):  # host arrays (e.g. metrics so far) stay host arrays
                 return np.asarray(r).astype(t.dtype)
             return jnp.asarray(r).astype(t.dtype)
         try:
-            tree = jax.tree.map(back, target, raw)
+            tree = jax.tree.unflatten(treedef, [back(t, i) for i, t in enumerate(leaves)])
         except Exception as e:
             raise CheckpointError(f"checkpoint {where} does not match the train state: {e}") from e
         for t, r in zip(jax.tree.leaves(target), jax.tree.leaves(tree)):

@@ -23,7 +23,8 @@ class _State:
 
 
 def _state(seed=0, width=3):
-    params = {"w": jnp.arange(width * 2, dtype=jnp.float32).reshape(width, 2) + seed, "b": jnp.zeros(2)}
+    params = {"w": jnp.arange(width * 2, dtype=jnp.float32).reshape(width, 2) + seed, "b": jnp.zeros(2),
+              "empty": jnp.zeros((0,))}  # MJX states hold zero-size arrays
     opt = optax.adam(1e-3).init(params)
     return _State(params=params, opt=opt, key=jax.random.key(seed), old_key=jax.random.PRNGKey(seed),
                   iteration=jnp.asarray(seed, jnp.int32))
