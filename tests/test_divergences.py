@@ -346,3 +346,21 @@ def test_shape_mismatch_raises_naming_shapes():
     dv.gaussian_alpha_divergence(jnp.zeros((4, 2)), jnp.zeros(2), jnp.zeros((5, 2)), jnp.zeros(2), 0.5)
   with pytest.raises(ValueError, match="action axis"):
     dv.gaussian_entropy(jnp.zeros(()))
+
+
+def test_overflow_gives_inf_with_finite_gradient():
+  # prod_i I_i ~ exp(a(1-a) K) overflows float32: +inf, and the gradient is 0, not NaN
+  fn = lambda m: dv.gaussian_alpha_divergence(m, jnp.zeros(1), jnp.zeros(1), jnp.zeros(1), -1.0)  # noqa: E731
+  assert np.isposinf(jax.jit(fn)(jnp.array([20.0])))
+  g = jax.jit(jax.grad(fn))(jnp.array([20.0]))
+  assert np.all(np.isfinite(g))
+  np.testing.assert_allclose(jax.jit(fn)(jnp.array([1.0])), math.expm1(1.0) / 2.0, rtol=1e-5)  # (e^{a(a-1)dm^2/2}-1)/(a(a-1))
+
+
+def test_sampled_alpha_divergence_gradients_finite_on_grid():
+  lr = jnp.linspace(-10.0, 10.0, 81)
+  for a in (-4.0, -1e-6, 0.0, 0.5, 1.0, 1 + 1e-6, 5.0):
+    g = jax.jit(jax.vmap(jax.grad(dv.sampled_alpha_divergence), in_axes=(0, None)))(lr, a)
+    assert np.all(np.isfinite(g))
+    # d/dl f_{1-a}(e^l) = e^l (e^{-a l} - 1) / (-a) -> sign of l (minimum at l = 0)
+    assert np.all(np.sign(np.asarray(g)) == np.sign(np.asarray(lr)))
