@@ -302,6 +302,16 @@ def curve(g: dict, c: int, metric: str) -> tuple[np.ndarray, np.ndarray, np.ndar
         return x, np.nanmean(y, 0), np.nanstd(y, 0), y.shape[0]
 
 
+def _kl_bound(g: dict, c: int) -> float | None:
+    """The point's own KL bound: MMPO's eps, TRPO's delta (with the KL constraint)."""
+    p = g["points"][c]
+    if g["algo"] == "mmpo":
+        return p.get("eps")
+    if g["algo"] == "trpo":
+        return p.get("delta")
+    return None
+
+
 def plot_metric(data, metric: str, path: str, ylabel: str, title: str) -> str | None:
     import matplotlib
     matplotlib.use("Agg")
@@ -332,6 +342,9 @@ def plot_metric(data, metric: str, path: str, ylabel: str, title: str) -> str | 
                 ax.plot(x, m, color=colors[lab], label=lab + note, lw=1.5,
                         marker="o" if len(x) <= 30 else None, ms=3)  # short runs: show the points
                 ax.fill_between(x, m - s, m + s, color=colors[lab], alpha=0.2, lw=0)
+                bound = _kl_bound(g, c) if metric == "kl" else None
+                if bound is not None:
+                    ax.axhline(bound, color=colors[lab], ls="--", lw=0.9)
         ax.set_xlim(left=0)
         ax.set_title(task_name(task))
         ax.set_xlabel("environment steps")
@@ -348,8 +361,10 @@ def plot_metric(data, metric: str, path: str, ylabel: str, title: str) -> str | 
                 handles.append(h)
                 labs.append(lab)
     seeds_txt = "/".join(map(str, sorted(n_seeds)))
+    bounds = metric == "kl" and any(g["algo"] in ("mmpo", "trpo") for g in data["groups"])
     fig.suptitle(f"{title}{' (' + data['preset'] + ')' if data['preset'] else ''}: mean over {seeds_txt} seeds, "
-                 f"shaded ± 1 std", fontsize=13)
+                 f"shaded ± 1 std" + ("\ndashed: the configuration's KL bound (MMPO eps, TRPO delta)" if bounds else ""),
+                 fontsize=13)
     fig.legend(handles, labs, loc="lower center", ncol=min(legend_cols, len(labs)), frameon=False, fontsize=10)
     fig.tight_layout(rect=(0, legend_h / fig.get_figheight(), 1, 0.95))
     os.makedirs(os.path.dirname(path), exist_ok=True)

@@ -257,7 +257,11 @@ def run_sweep(spec: SweepSpec) -> int:
         for task in spec.tasks:
             rpath = os.path.join(spec.out, "parts", f"random__{task}.json")
             if not os.path.exists(rpath):
-                files.atomic_write_json(rpath, random_baseline(spec, task))
+                t0 = time.perf_counter()
+                rb = random_baseline(spec, task)
+                files.atomic_write_json(rpath, rb)
+                progress.say(f"[{task}] random-action baseline: {rb['mean']:.2f} ({rb['episodes']} episodes x "
+                             f"{len(spec.seeds)} seeds, {time.perf_counter() - t0:.1f} s with compile)")
             for group in spec.groups:
                 part_path = os.path.join(spec.out, "parts", f"{task}__{group.name}.npz")
                 if os.path.exists(part_path):

@@ -12,6 +12,9 @@ import pytest
 
 from mmpo_jax.checkpoint import CheckpointError, Checkpointer
 
+# orbax's background threads may outlive a closed asyncio loop at interpreter exit; harmless
+pytestmark = pytest.mark.filterwarnings("ignore::pytest.PytestUnraisableExceptionWarning")
+
 
 @flax.struct.dataclass
 class _State:

@@ -12,6 +12,9 @@ import pytest
 from experiments import presets, report, sweep
 from experiments.files import load_npz
 
+# orbax's background threads may outlive a closed asyncio loop at interpreter exit; harmless
+pytestmark = pytest.mark.filterwarnings("ignore::pytest.PytestUnraisableExceptionWarning")
+
 @pytest.fixture(autouse=True, scope="module")
 def _compilation_cache(tmp_path_factory):
     """Reuse compiled programs between the sweeps of this module (each builds a fresh trainer)."""
