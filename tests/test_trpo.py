@@ -244,11 +244,14 @@ def tiny_policy_problem(key):
   return p_old, surrogate, mean_kl_from(p_old)
 
 
+P_OLD, SURROGATE, MEAN_KL = tiny_policy_problem(jax.random.PRNGKey(21))
+kl_update = jax.jit(lambda p, dl: trpo.trust_region_update(SURROGATE, MEAN_KL, p, dl))
+
+
 def test_trust_region_update_on_tiny_policy_respects_bound():
-  p_old, surrogate, divergence = tiny_policy_problem(jax.random.PRNGKey(21))
-  upd = jax.jit(lambda p, dl: trpo.trust_region_update(surrogate, divergence, p, dl))
+  p_old, surrogate, divergence = P_OLD, SURROGATE, MEAN_KL
   for delta in (0.01, 0.05):
-    new, info = upd(p_old, delta)
+    new, info = kl_update(p_old, delta)
     assert bool(info.accepted)
     assert 0.0 < float(divergence(new)) <= 1.5 * delta
     np.testing.assert_allclose(info.divergence, divergence(new), rtol=1e-5)
@@ -257,7 +260,7 @@ def test_trust_region_update_on_tiny_policy_respects_bound():
 
 
 def test_trust_region_update_alpha_divergence_and_vmap_over_delta():
-  p_old, surrogate, _ = tiny_policy_problem(jax.random.PRNGKey(22))
+  p_old, surrogate = P_OLD, SURROGATE
   mean_old, ls_old = policy(p_old, OBS)
 
   def update(delta, alpha):
@@ -276,7 +279,7 @@ def test_trust_region_update_alpha_divergence_and_vmap_over_delta():
   gains = np.asarray(info.expected_improvement)
   assert gains[0] < gains[1] < gains[2]
   # alpha = 1 row equals the plain-KL TRPO step of the same problem (alpha-div at 1 is KL)
-  new_kl, _ = jax.jit(lambda dl: trpo.trust_region_update(surrogate, mean_kl_from(p_old), p_old, dl))(deltas[1])
+  new_kl, _ = kl_update(p_old, deltas[1])
   for a, b in zip(jax.tree_util.tree_leaves(new), jax.tree_util.tree_leaves(new_kl)):
     np.testing.assert_allclose(a[1], b, rtol=1e-3, atol=1e-6)
 
