@@ -16,7 +16,9 @@ from __future__ import annotations
 import json
 import math
 import os
+import signal
 import sys
+import threading
 import time
 import warnings
 from typing import Any
@@ -242,6 +244,10 @@ def random_baseline(spec: SweepSpec, task: str) -> dict:
 
 # ------------------------------------------------------------------------------------ the sweep
 
+def _raise_interrupt(signum, frame):
+    raise KeyboardInterrupt(f"signal {signum}")
+
+
 def run_sweep(spec: SweepSpec) -> int:
     from experiments import report
 
@@ -250,6 +256,8 @@ def run_sweep(spec: SweepSpec) -> int:
     cfg_path = os.path.join(spec.out, "config.json")
     if not os.path.exists(cfg_path):
         files.atomic_write_json(cfg_path, spec.to_json())
+    if threading.current_thread() is threading.main_thread():  # a kill: same clean stop as Ctrl-C
+        signal.signal(signal.SIGTERM, _raise_interrupt)
     limit = os.environ.get(STOP_ENV)
     stop = {"chunks": 0, "limit": int(limit) if limit else None}
     t_start = time.perf_counter()

@@ -105,3 +105,20 @@ def test_curve_carries_returns_forward_and_drops_nan_seeds(tmp_path):
 def test_missing_files_exit_2(tmp_path, capsys):
     assert report.main([str(tmp_path)]) == 2
     assert "not a finished run directory" in capsys.readouterr().err
+
+
+def test_notebook_runs_on_a_run_directory(tmp_path, monkeypatch):
+    import matplotlib
+    matplotlib.use("Agg")
+    nb_path = os.path.join(os.path.dirname(__file__), "..", "notebooks", "explore_run.ipynb")
+    nb = json.load(open(nb_path))
+    assert nb["nbformat"] == 4 and all(c["cell_type"] in ("markdown", "code") for c in nb["cells"])
+    d = fake_run(str(tmp_path / "r"), ["hopper"], SAMPLED, RANDOM)
+    report.write_report(d)
+    monkeypatch.chdir(os.path.join(os.path.dirname(__file__), ".."))
+    g = {}
+    for c in nb["cells"]:
+        if c["cell_type"] == "code":
+            src = "".join(c["source"]).replace('RUN_DIRS = ["runs/quick"]', f"RUN_DIRS = [{d!r}]")
+            exec(compile(src, "explore_run.ipynb", "exec"), g)
+    assert g["data"]["tasks"] == ["hopper"]
