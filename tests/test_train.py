@@ -7,7 +7,6 @@ import numpy as np
 import pytest
 
 from mmpo_jax import config
-from mmpo_jax.config import ALGOS
 from mmpo_jax.train import make_train, make_trainer
 
 # vmapped and unvmapped programs batch their matmuls differently; after a few iterations of
@@ -73,7 +72,8 @@ def test_vmap_over_grid_equals_separate_runs_and_compiles_once():
 
 
 def test_chunked_run_equals_one_run():
-    static = toy_static(total_steps=4 * 256)
+    # one environment: rollout length 256 (the other tests use 8 envs of 32 steps)
+    static = toy_static(num_envs=1, total_steps=4 * 256)
     t = make_trainer(static)
     hp = config.default_hparams("mmpo").as_arrays()
     run = jax.jit(t.run, static_argnums=2)
@@ -87,20 +87,6 @@ def test_chunked_run_equals_one_run():
     assert int(s_b.iteration) == 4
     chex_equal = jax.tree.map(lambda a, b: bool(jnp.array_equal(a, b, equal_nan=True)), s_full, s_b)
     assert all(jax.tree.leaves(chex_equal))
-
-
-@pytest.mark.parametrize("algo", ALGOS)
-@pytest.mark.parametrize("num_envs", [1, 8])
-def test_every_algorithm_runs_on_one_and_many_envs(algo, num_envs):
-    static = toy_static(algo, num_envs=num_envs, total_steps=2 * 256)
-    state, metrics = jax.jit(make_train(static))(config.default_hparams(algo).as_arrays(), jax.random.PRNGKey(3))
-    assert metrics["env_steps"].shape == (2,)
-    np.testing.assert_array_equal(np.asarray(metrics["env_steps"]), [256.0, 512.0])
-    assert float(metrics["nan"][-1]) == 0.0
-    for k in ("entropy", "kl", "loss_value"):
-        assert np.all(np.isfinite(np.asarray(metrics[k]))), k
-    assert state.collector.env.obs.shape[0] == num_envs
-    assert int(state.iteration) == 2
 
 
 def test_invalid_static_config_is_rejected():

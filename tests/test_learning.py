@@ -1,0 +1,100 @@
+"""Learning tests with real thresholds, and the algorithms' defining properties.
+
+Cheap enough for CI: every algorithm on the pure-JAX point_mass task, MMPO (and the properties) on
+MJX inverted_pendulum with a reduced budget.
+"""
+
+import functools
+
+import jax
+import numpy as np
+import pytest
+
+from mmpo_jax import config
+from mmpo_jax.config import ALGOS
+from mmpo_jax.evaluate import make_evaluate, make_random_baseline
+from mmpo_jax.train import make_train, make_trainer
+
+TOY_STEPS = 40 * 512
+
+
+def _train(static, hp, seed=0):
+    return jax.jit(make_train(static))(hp.as_arrays(), jax.random.PRNGKey(seed))
+
+
+def _toy(algo, **kw):
+    base = dict(num_envs=16, steps_per_iter=512, minibatch_size=64, epochs=4, total_steps=TOY_STEPS,
+                value_minibatch=64)
+    base.update(kw)
+    return config.default_static(algo, "point_mass", **base)
+
+
+@pytest.mark.parametrize("algo", ALGOS)
+def test_every_algorithm_improves_on_point_mass(algo):
+    static = _toy(algo)
+    state, m = _train(static, config.default_hparams(algo))
+    ret = np.asarray(m["episode_return"])
+    first, last = np.nanmean(ret[:3]), np.nanmean(ret[-3:])
+    # the return is negative (distance cost); learning must close at least half of the gap to 0
+    assert last > first + 0.5 * abs(first), (algo, first, last)
+    assert float(m["nan"][-1]) == 0.0
+    if algo != "mmpo":  # one final-score check is enough (each compiles an evaluation program)
+        return
+    ev = jax.jit(make_evaluate(static))(state, jax.random.PRNGKey(9))
+    rnd = jax.jit(make_random_baseline(static))(jax.random.PRNGKey(9))
+    assert float(ev["mean_action_return"]) > float(rnd) + 0.5 * abs(float(rnd)), (algo, ev, rnd)
+
+
+@functools.lru_cache(maxsize=None)
+def _pendulum_train(algo, num_envs=16, iterations=25, steps_per_iter=1024):
+    """One compiled program per (algorithm, shape); swept values (eps, beta) reuse it."""
+    static = config.default_static(algo, "inverted_pendulum", num_envs=num_envs, steps_per_iter=steps_per_iter,
+                                   minibatch_size=64, epochs=5, total_steps=iterations * steps_per_iter,
+                                   value_minibatch=64)
+    return jax.jit(make_train(static))
+
+
+def _pendulum_run(algo, **hp_kw):
+    hp = config.default_hparams(algo, **hp_kw)
+    return None, hp, _pendulum_train(algo)(hp.as_arrays(), jax.random.PRNGKey(0))
+
+
+@pytest.mark.parametrize("algo", ["fppo", "ppo", "ppo_kl"])
+def test_other_algorithms_run_on_mjx_pendulum_with_one_env(algo):
+    state, m = _pendulum_train(algo, num_envs=1, iterations=3, steps_per_iter=256)(
+        config.default_hparams(algo).as_arrays(), jax.random.PRNGKey(0))
+    assert float(m["nan"][-1]) == 0.0
+    for k in ("entropy", "kl", "loss_value"):
+        assert np.all(np.isfinite(np.asarray(m[k]))), k
+    assert np.nansum(np.asarray(m["episodes"])) > 0
+
+
+def test_mmpo_learns_inverted_pendulum_and_keeps_kl_bound():
+    static, hp, (state, m) = _pendulum_run("mmpo", eps=0.015)
+    ret = np.asarray(m["episode_return"])
+    assert np.nanmean(ret[-3:]) > 3 * np.nanmean(ret[:2]), ret
+    kl = np.asarray(m["kl"])
+    share = np.mean(kl <= 1.5 * 0.015)
+    assert share >= 0.9, (share, kl)
+
+
+def test_trpo_accepted_steps_satisfy_the_divergence_bound():
+    static, hp, (state, m) = _pendulum_run("trpo", delta=0.01)
+    accepted = np.asarray(m["step_accepted"]) > 0
+    assert accepted.mean() > 0.5
+    kl = np.asarray(m["kl"])[accepted]
+    assert np.all(kl <= 1.5 * 0.01 + 1e-6), kl
+    assert np.all(np.asarray(m["divergence"])[accepted] <= 1.5 * 0.01 + 1e-6)
+
+
+def test_mmpo_ent_lowers_entropy_at_least_at_rate_beta():
+    beta = -0.01
+    static, hp, (state, m) = _pendulum_run("mmpo", eps=0.02, beta=beta)
+    active = np.asarray(m["ent_ramp_active"]) > 0
+    assert active.mean() > 0.5
+    change = np.asarray(m["entropy_change"])[active]
+    # the ramp drives mean[H_new - H_old] down to beta within each iteration; allow 20% slack
+    assert np.mean(change) <= 0.8 * beta, change
+    assert np.all(change <= 0.0), change
+    _, _, (_, m_plain) = _pendulum_run("mmpo", eps=0.02)
+    assert np.asarray(m["entropy"])[-1] < np.asarray(m_plain["entropy"])[-1]
