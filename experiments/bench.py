@@ -113,7 +113,7 @@ def make_env(task, ls_iterations=None, solver_iterations=None):
 
 
 def make_raw_runner(env, batch, steps):
-    """jit(key -> final obs sum): reset `batch` envs, scan `steps` vmapped steps, random actions."""
+    """jit((state, key) -> (state, reward sum)): scan `steps` vmapped steps with random actions."""
     step = jax.vmap(env.step)
 
     def body(state, key):
@@ -125,8 +125,29 @@ def make_raw_runner(env, batch, steps):
         state, rewards = jax.lax.scan(body, state, jax.random.split(key, steps))
         return state, jnp.sum(rewards)
 
-    reset = jax.jit(jax.vmap(env.reset))
-    return reset, jax.jit(run, donate_argnums=0)
+    return jax.jit(run, donate_argnums=0)
+
+
+_RESET_CACHE = {}
+
+
+def initial_batch(env, batch, key):
+    """`batch` copies of one jitted reset, each with its own PRNG key.
+
+    One reset executable per task serves every batch size (a vmapped reset would compile again
+    per size); the envs start from the same physics state and diverge under their own random
+    actions and fresh-key auto-resets, which is all a throughput measurement needs.
+    """
+    if id(env) not in _RESET_CACHE:
+        _RESET_CACHE[id(env)] = (env, jax.jit(env.reset))
+    state = _RESET_CACHE[id(env)][1](key)
+    state = jax.tree_util.tree_map(lambda x: jnp.broadcast_to(x, (batch, *x.shape)), state)
+    return state.replace(key=jax.random.split(key, batch))
+
+
+def _key(seed):
+    """A raw uint32[2] threefry key derived from seed (brax envs expect raw keys)."""
+    return jax.random.fold_in(jnp.zeros((2,), jnp.uint32), seed)
 
 
 def _block(x):
@@ -135,10 +156,10 @@ def _block(x):
 
 def bench_raw_one(env, batch, steps, repeats, seed):
     """Time compile+first run and steady-state runs of one (env, batch)."""
-    key = jax.random.PRNGKey(seed)
-    reset, run = make_raw_runner(env, batch, steps)
+    key = _key(seed)
+    run = make_raw_runner(env, batch, steps)
     t0 = time.perf_counter()
-    state = _block(reset(jax.random.split(key, batch)))
+    state = _block(initial_batch(env, batch, key))
     reset_s = time.perf_counter() - t0
     t0 = time.perf_counter()
     state, total = _block(run(state, jax.random.fold_in(key, 0)))
@@ -150,7 +171,7 @@ def bench_raw_one(env, batch, steps, repeats, seed):
         times.append(time.perf_counter() - t0)
     best = min(times) if times else first_s
     return {
-        "reset_compile_and_run_s": reset_s,
+        "reset_s": reset_s,
         "first_call_s": first_s,
         "compile_s_est": max(first_s - best, 0.0),
         "steady_s": times,
@@ -257,7 +278,7 @@ def _rollout_q(env, batch, steps, seed):
     """jit rollout of fixed random actions -> (q trajectory [T, B, nq], runner)."""
     rng = np.random.default_rng(seed)
     actions = jnp.asarray(rng.uniform(-1, 1, (steps, batch, env.action_size)), jnp.float32)
-    keys = jax.random.split(jax.random.PRNGKey(seed), batch)
+    keys = jax.random.split(_key(seed), batch)
 
     @jax.jit
     def run(keys, actions):

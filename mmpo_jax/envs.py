@@ -219,7 +219,7 @@ class BraxEnv(Env):
         self.episode_length = int(episode_length)
         self.action_size = int(brax_env.action_size)
         # eval_shape: brax's observation_size runs an eager (slow, un-jitted) MJX reset.
-        shape = jax.eval_shape(brax_env.reset, jax.random.PRNGKey(0)).obs.shape
+        shape = jax.eval_shape(brax_env.reset, jnp.zeros((2,), jnp.uint32)).obs.shape  # raw key
         self.observation_size = int(shape[-1])
 
     @property

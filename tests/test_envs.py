@@ -1,0 +1,244 @@
+"""Tests for mmpo_jax.envs (CPU).
+
+MJX compiles take ~15-40 s per task on a 2-core CPU, so each task is compiled ONCE: a jitted
+`rollout(keys [N, 2], actions [T, N, A])` that resets N envs and scans T vmapped steps. Actions are
+an input, so random, periodic and constant action patterns reuse the same executable.
+"""
+
+import functools
+import warnings
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from mmpo_jax import envs
+
+# Observation / action sizes as documented in docs/ENVIRONMENTS.md (brax MJX versions).
+SIZES = {
+    "halfcheetah": (17, 6),
+    "hopper": (11, 3),
+    "inverted_double_pendulum": (8, 1),  # gym: 11
+    "inverted_pendulum": (4, 1),
+    "reacher": (11, 2),
+    "swimmer": (8, 2),
+    "walker2d": (17, 6),
+    "point_mass": (2, 2),
+}
+# Short limits for the tests (20 steps); reacher and the toy keep their default (50).
+TEST_LIMIT = {"reacher": None, "point_mass": None}
+N_ENVS, T_STEPS = 4, 200
+
+
+class Rollout(NamedTuple):
+    init_obs: np.ndarray  # [N, obs]
+    init_steps: np.ndarray  # [N]
+    init_q: np.ndarray  # [N, nq] (MJX tasks) or [N, 2]
+    init_qd: np.ndarray
+    reward: np.ndarray  # [T, N]
+    terminated: np.ndarray
+    truncated: np.ndarray
+    final_obs: np.ndarray  # [T, N, obs]
+    obs: np.ndarray  # [T, N, obs] state.obs after each step
+    steps: np.ndarray  # [T, N] state.steps after each step
+    q: np.ndarray  # [T, N, nq] inner q after each step (reset one where done)
+
+
+def _qs(inner):
+    if isinstance(inner, envs.PointMassState):
+        return inner.pos, jnp.zeros_like(inner.pos)
+    return inner.pipeline_state.q, inner.pipeline_state.qd
+
+
+def _rollout(env, keys, actions):
+    state = jax.vmap(env.reset)(keys)
+
+    def body(s, a):
+        s, r = jax.vmap(env.step)(s, a)
+        return s, (r, s.obs, s.steps, _qs(s.inner)[0])
+
+    _, (res, obs, steps, q) = jax.lax.scan(body, state, actions)
+    q0, qd0 = _qs(state.inner)
+    return (state.obs, state.steps, q0, qd0, res.reward, res.terminated, res.truncated,
+            res.final_obs, obs, steps, q)
+
+
+@functools.lru_cache(maxsize=None)
+def built(name):
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        env = envs.make(name, episode_length=TEST_LIMIT.get(name, 20))
+    return env, jax.jit(functools.partial(_rollout, env))
+
+
+def pattern_actions(name, env, rng):
+    t = np.arange(T_STEPS)[:, None, None]
+    if name == "swimmer":  # travelling wave: joint 2 lags joint 1 by a quarter period
+        dt = float(env.brax_env.dt)
+        w = 2 * np.pi / 1.5
+        a = np.concatenate([np.sin(w * dt * t), np.sin(w * dt * t - np.pi / 2)], -1)
+        return np.broadcast_to(a, (T_STEPS, N_ENVS, 2))
+    if name in ("hopper", "walker2d"):  # constant full torque: falls over
+        return np.ones((T_STEPS, N_ENVS, env.action_size))
+    return np.zeros((T_STEPS, N_ENVS, env.action_size))
+
+
+@functools.lru_cache(maxsize=None)
+def rollout(name, kind, seed=0):
+    env, fn = built(name)
+    rng = np.random.default_rng(seed)
+    if kind == "random":
+        actions = rng.uniform(-1, 1, (T_STEPS, N_ENVS, env.action_size))
+    else:
+        actions = pattern_actions(name, env, rng)
+    keys = jax.random.split(jax.random.PRNGKey(seed), N_ENVS)
+    out = fn(keys, jnp.asarray(actions, jnp.float32))
+    return Rollout(*[np.asarray(x) for x in out]), np.asarray(actions, np.float32)
+
+
+ALL = envs.NAMES + envs.TOY_NAMES
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("name", ALL)
+def test_steps_finite_with_documented_sizes(name):
+    env, _ = built(name)
+    assert (env.observation_size, env.action_size) == SIZES[name]
+    r, _ = rollout(name, "random")
+    assert r.obs.shape == (T_STEPS, N_ENVS, SIZES[name][0])
+    for x in (r.init_obs, r.reward, r.final_obs, r.obs, r.q):
+        assert np.all(np.isfinite(x)), name
+    assert r.reward.dtype == np.float32 and r.terminated.dtype == bool
+    assert np.all(r.init_steps == 0)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("name", ALL)
+def test_resets_with_different_keys_differ(name):
+    r, _ = rollout(name, "random")
+    for i in range(N_ENVS):
+        for j in range(i + 1, N_ENVS):
+            assert not np.allclose(r.init_obs[i], r.init_obs[j])
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("name", ALL)
+def test_time_limit_and_auto_reset(name):
+    env, _ = built(name)
+    limit = env.episode_length
+    assert limit == (50 if name in ("reacher", "point_mass") else TEST_LIMIT.get(name, 20))
+    n_trunc = 0
+    for kind in ("random", "pattern"):
+        r, _ = rollout(name, kind)
+        done = r.terminated | r.truncated
+        assert not np.any(r.terminated & r.truncated)
+        prev_steps = np.concatenate([r.init_steps[None], r.steps[:-1]], 0)
+        # Truncation exactly when the limit is reached without termination.
+        np.testing.assert_array_equal(r.truncated, (prev_steps + 1 == limit) & ~r.terminated)
+        np.testing.assert_array_equal(r.steps, np.where(done, 0, prev_steps + 1))
+        # final_obs is the pre-reset observation; state.obs is the reset one where done.
+        np.testing.assert_array_equal(r.final_obs[~done], r.obs[~done])
+        for t, i in zip(*np.nonzero(done)):
+            assert not np.allclose(r.final_obs[t, i], r.obs[t, i])
+            # fresh initial state: differs from this env's first initial state and from every
+            # other reset of the rollout
+            assert not np.allclose(r.obs[t, i], r.init_obs[i])
+        resets = r.obs[done]
+        assert len({tuple(np.round(x, 6)) for x in resets}) == len(resets)
+        n_trunc += int(r.truncated.sum())
+    assert n_trunc > 0
+
+
+@pytest.mark.parametrize("name", envs.NAMES)
+def test_default_episode_limits(name):
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        env = envs.make(name)
+    assert env.episode_length == (50 if name == "reacher" else 1000)
+    assert env.name == name
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("name", ["hopper", "walker2d"])
+def test_falling_terminates(name):
+    n_term = 0
+    for kind in ("random", "pattern"):
+        r, _ = rollout(name, kind)
+        assert not np.any(r.terminated & r.truncated)
+        n_term += int(r.terminated.sum())
+        # fallen: the final (pre-reset) state is unhealthy; the reset state is upright again
+        for t, i in zip(*np.nonzero(r.terminated)):
+            assert r.steps[t, i] == 0
+    assert n_term > 0
+
+
+@pytest.mark.slow
+def test_swimmer_travelling_wave_moves_forward():
+    r, _ = rollout("swimmer", "pattern")
+    x_vel = r.final_obs[..., 3]  # qvel[0]: slider1 (x) velocity
+    assert np.all(x_vel.mean(0) > 0.02), x_vel.mean(0)
+    assert r.reward.mean() > 0.02
+
+
+@pytest.mark.slow
+def test_swimmer_mjx_matches_mujoco_c():
+    """The MJX fluid model (density 4000, viscosity 0.1) follows MuJoCo's C implementation."""
+    import mujoco
+
+    env, _ = built("swimmer")
+    r, actions = rollout("swimmer", "pattern")
+    m = env.sys.mj_model
+    d = mujoco.MjData(m)
+    d.qpos[:], d.qvel[:] = r.init_q[0], r.init_qd[0]
+    for t in range(env.episode_length - 1):  # r.q at the last step is the reset state
+        d.ctrl[:] = actions[t, 0]
+        for _ in range(env.brax_env._n_frames):
+            mujoco.mj_step(m, d)
+        np.testing.assert_allclose(d.qpos, r.q[t, 0], atol=2e-3)
+
+
+def test_unknown_name_lists_names():
+    with pytest.raises(ValueError) as err:
+        envs.make("ant")
+    for name in envs.NAMES + envs.TOY_NAMES:
+        assert name in str(err.value)
+
+
+def test_solver_options_passthrough():
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        default = envs.make("hopper")
+        fast = envs.make("hopper", ls_iterations=8)
+        both = envs.make("hopper", solver_iterations=2, ls_iterations=4)
+    assert (default.sys.opt.iterations, default.sys.opt.ls_iterations) == (4, 50)
+    assert (fast.sys.opt.iterations, fast.sys.opt.ls_iterations) == (4, 8)
+    assert (both.sys.opt.iterations, both.sys.opt.ls_iterations) == (2, 4)
+    with pytest.raises(ValueError):
+        envs.make("point_mass", ls_iterations=8)
+
+
+def test_point_mass_exact_dynamics():
+    r, actions = rollout("point_mass", "random")
+    prev = np.concatenate([r.init_obs[None], r.obs[:-1]], 0)
+    np.testing.assert_allclose(r.final_obs, prev + 0.1 * actions, atol=1e-6)
+    dist = np.linalg.norm(r.final_obs, axis=-1)
+    np.testing.assert_allclose(r.reward, -dist - 0.01 * (actions**2).sum(-1), atol=1e-5)
+    assert not r.terminated.any()
+    assert r.truncated[49].all() and r.truncated[99].all() and r.truncated.sum() == 4 * N_ENVS
+
+
+def test_point_mass_optional_termination_and_jit_vmap():
+    env = envs.make("point_mass", terminate_distance=1.5, episode_length=30)
+    keys = jax.random.split(jax.random.PRNGKey(3), 8)
+    state = jax.jit(jax.vmap(env.reset))(keys)
+    step = jax.jit(jax.vmap(env.step))
+    away = jnp.sign(state.obs)  # push away from the origin: leaves |pos| <= 1.5 within 10 steps
+    any_term = np.zeros(8, bool)
+    for _ in range(12):
+        state, res = step(state, away)
+        assert not np.any(np.asarray(res.terminated & res.truncated))
+        any_term |= np.asarray(res.terminated)
+        away = jnp.where(res.terminated[:, None], jnp.sign(state.obs), away)
+    assert any_term.all()
