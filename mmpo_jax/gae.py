@@ -15,51 +15,51 @@ import jax.numpy as jnp
 
 
 class GAEOutput(NamedTuple):
-  advantages: chex.Array  # [T, N]
-  returns: chex.Array  # [T, N] = advantages + values (the value-regression target R_t)
+    advantages: chex.Array  # [T, N]
+    returns: chex.Array  # [T, N] = advantages + values (the value-regression target R_t)
 
 
 def _gae_step(carry, xs):
-  """One reverse step: A_t = delta_t + gamma lam (1 - done_t) A_{t+1}."""
-  gamma_lam = carry[1]
-  delta, done = xs
-  adv = delta + gamma_lam * (1.0 - done) * carry[0]
-  return (adv, gamma_lam), adv
+    """One reverse step: A_t = delta_t + gamma lam (1 - done_t) A_{t+1}."""
+    gamma_lam = carry[1]
+    delta, done = xs
+    adv = delta + gamma_lam * (1.0 - done) * carry[0]
+    return (adv, gamma_lam), adv
 
 
 def generalized_advantage_estimation(rewards, values, next_values, terminations, truncations,
                                      gamma, lam) -> chex.Array:
-  """GAE advantages, [T, N] -> [T, N].
+    """GAE advantages, [T, N] -> [T, N].
 
-  ``delta_t = r_t + gamma (1 - term_t) V(s_{t+1}) - V(s_t)`` and
-  ``A_t = delta_t + gamma lam (1 - done_t) A_{t+1}`` with ``done_t = term_t or trunc_t``: a
-  termination bootstraps 0, a time-limit truncation bootstraps ``next_values[t]`` (V of the true
-  final state), and in both cases nothing is carried over from the next episode. ``A`` after the
-  last step is 0 (the last step bootstraps through ``next_values[T-1]`` in delta).
+    ``delta_t = r_t + gamma (1 - term_t) V(s_{t+1}) - V(s_t)`` and
+    ``A_t = delta_t + gamma lam (1 - done_t) A_{t+1}`` with ``done_t = term_t or trunc_t``: a
+    termination bootstraps 0, a time-limit truncation bootstraps ``next_values[t]`` (V of the true
+    final state), and in both cases nothing is carried over from the next episode. ``A`` after the
+    last step is 0 (the last step bootstraps through ``next_values[T-1]`` in delta).
 
-  Args:
-    rewards, values, next_values: float [T, N].
-    terminations, truncations: bool or {0, 1} float [T, N].
-    gamma, lam: scalars (may be traced).
-  Returns:
-    advantages [T, N] (float dtype of ``rewards``).
-  """
-  chex.assert_rank(rewards, 2)
-  chex.assert_equal_shape([rewards, values, next_values, terminations, truncations])
-  dtype = jnp.result_type(rewards, values, next_values, float)
-  term = jnp.asarray(terminations).astype(dtype)
-  done = jnp.logical_or(jnp.asarray(terminations).astype(bool),
-                        jnp.asarray(truncations).astype(bool)).astype(dtype)
-  gamma = jnp.asarray(gamma, dtype)
-  deltas = rewards + gamma * (1.0 - term) * next_values - values
-  init = (jnp.zeros(rewards.shape[1:], dtype), gamma * jnp.asarray(lam, dtype))
-  _, adv = jax.lax.scan(_gae_step, init, (deltas.astype(dtype), done), reverse=True)
-  return adv
+    Args:
+        rewards, values, next_values: float [T, N].
+        terminations, truncations: bool or {0, 1} float [T, N].
+        gamma, lam: scalars (may be traced).
+    Returns:
+        advantages [T, N] (float dtype of ``rewards``).
+    """
+    chex.assert_rank(rewards, 2)
+    chex.assert_equal_shape([rewards, values, next_values, terminations, truncations])
+    dtype = jnp.result_type(rewards, values, next_values, float)
+    term = jnp.asarray(terminations).astype(dtype)
+    done = jnp.logical_or(jnp.asarray(terminations).astype(bool),
+                          jnp.asarray(truncations).astype(bool)).astype(dtype)
+    gamma = jnp.asarray(gamma, dtype)
+    deltas = rewards + gamma * (1.0 - term) * next_values - values
+    init = (jnp.zeros(rewards.shape[1:], dtype), gamma * jnp.asarray(lam, dtype))
+    _, adv = jax.lax.scan(_gae_step, init, (deltas.astype(dtype), done), reverse=True)
+    return adv
 
 
 def gae_advantages_and_returns(rewards, values, next_values, terminations, truncations,
                                gamma, lam) -> GAEOutput:
-  """``generalized_advantage_estimation`` plus the returns ``R_t = A_t + V(s_t)`` (Eq. 3.8 target)."""
-  adv = generalized_advantage_estimation(rewards, values, next_values, terminations, truncations,
-                                         gamma, lam)
-  return GAEOutput(advantages=adv, returns=adv + values)
+    """``generalized_advantage_estimation`` plus the returns ``R_t = A_t + V(s_t)`` (Eq. 3.8 target)."""
+    adv = generalized_advantage_estimation(rewards, values, next_values, terminations, truncations,
+                                           gamma, lam)
+    return GAEOutput(advantages=adv, returns=adv + values)
