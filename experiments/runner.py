@@ -249,18 +249,26 @@ def _raise_interrupt(signum, frame):
 
 
 def run_sweep(spec: SweepSpec) -> int:
-    from experiments import report
-
     progress = Progress(spec.progress)
     os.makedirs(spec.out, exist_ok=True)
+    t_start = time.perf_counter()
     cfg_path = os.path.join(spec.out, "config.json")
     if not os.path.exists(cfg_path):
         files.atomic_write_json(cfg_path, spec.to_json())
-    if threading.current_thread() is threading.main_thread():  # a kill: same clean stop as Ctrl-C
-        signal.signal(signal.SIGTERM, _raise_interrupt)
+    main_thread = threading.current_thread() is threading.main_thread()
+    old_handler = signal.signal(signal.SIGTERM, _raise_interrupt) if main_thread else None  # kill = Ctrl-C
+    try:
+        return _run_sweep(spec, progress, t_start)
+    finally:
+        if main_thread:
+            signal.signal(signal.SIGTERM, old_handler)
+
+
+def _run_sweep(spec: SweepSpec, progress: Progress, t_start: float) -> int:
+    from experiments import report
+
     limit = os.environ.get(STOP_ENV)
     stop = {"chunks": 0, "limit": int(limit) if limit else None}
-    t_start = time.perf_counter()
     try:
         for task in spec.tasks:
             rpath = os.path.join(spec.out, "parts", f"random__{task}.json")
@@ -288,7 +296,11 @@ def run_sweep(spec: SweepSpec) -> int:
     paths = report.write_report(spec.out)
     progress.say(f"total wall time {time.perf_counter() - t_start:.1f} s")
     progress.say(report.console_summary(spec.out))
-    progress.say("results: " + ", ".join(paths))
+    tables = [p for p in paths if not p.endswith(".png")]
+    plots = [p for p in paths if p.endswith(".png")]
+    progress.say(f"summary: {tables[0]}  (also {', '.join(os.path.basename(p) for p in tables[1:])})\n"
+                 f"plots:   {', '.join(plots)}\n"
+                 f"regenerate with: python -m experiments.report {spec.out}")
     return 0
 
 
