@@ -15,6 +15,20 @@ Modes
 - `solver`: trajectory agreement of a solver setting with brax's default (max |dq| over a rollout of
   the same random actions) and CPU/GPU step latency of both: the check behind using
   `ls_iterations=8`.
+- `train`: per task, env steps/s of this library's training loop (`jit(vmap(trainer.run))` over a
+  chunk of `iterations` iterations for `runs` runs of `num_envs` envs) vs raw MJX stepping (random
+  actions, `scan` of `vmap(env.step)`) at the same batch runs x num_envs and the same number of
+  sequential steps, in the same process. `lower().compile()` is timed apart; steady state is a
+  later call timed with `block_until_ready`. Keys per task: raw_sps, train_sps, ratio, batch,
+  compile_s, step_latency_ms (issue 6 target: ratio >= 0.85).
+- `brax_ppo`: brax's own PPO trainer (`brax.training.agents.ppo.train`, its standard halfcheetah
+  configuration) and this library's `ppo` at the same sizes (`ours_ppo_same_config`): training
+  env steps/s with compile and evaluation excluded (issue 6 target: ours >= 2 x brax).
+  `ppo_sides=brax,ours` picks and orders the two; `ours_ppo` is the mode of `ours` alone.
+- `table3_4`: the Table 3.4 protocol end to end (compile included), one
+  `python -m experiments.sweep preset=table3.4 env=<task>` subprocess per task, `concurrency` at a
+  time on one device; with total_steps < 1e6 the full-protocol time is *projected* (labelled so).
+Modes join with commas (`train,brax_ppo`): one process, one time budget, one results file.
 
 Flags
 - tasks: comma list of envs.NAMES / TOY_NAMES, or `all` (the seven thesis tasks).
@@ -28,6 +42,21 @@ Flags
   card is `jax.devices()[0].device_kind` sanitised ("cpu" on CPU). tag: optional file suffix.
 - max_seconds: skip remaining measurements once this wall time is exceeded (0 = no limit).
 
+Flags of train / brax_ppo / table3_4
+- algo (mmpo), runs (12 = 2 configs x 6 seeds; mmpo alternates Table 3.4's two points),
+  num_envs (16), iterations (2, per timed chunk), total_steps (1e6: sets the iteration count the
+  trainer anneals over; table3_4: steps per run), steps_per_iter / epochs / minibatch_size
+  (default: the algorithm's), repeats (steady calls, best taken), ls_iterations (one value or
+  default), inner (1: also time brax's own env.step without our time limit / auto-reset).
+- ppo_task (halfcheetah), ppo_envs (2048), ppo_unroll (20), ppo_minibatches (32), ppo_batch
+  (512), ppo_epochs (8), brax_evals (3: brax's first epoch then holds compile, its second is the
+  steady one), brax_steps (0 = 2 epochs of one brax training step each), ppo_iterations (4).
+- concurrency (1), sweep_args (extra sweep words, `;`-separated), seeds (6).
+- max_seconds: no measurement starts after this wall time, nor one whose expected length
+  (the longest of its kind so far) would pass it; hard_seconds: a watchdog records what was
+  running and ends the process (exit 3) at this wall time (0 = off).
+New modes write <out>/<card>-throughput.{json,md} (merged with what is there) and <out>/latest.json.
+
 Results are rewritten after every measurement, so a run killed by a time limit keeps what it did.
 """
 
@@ -40,6 +69,7 @@ import os
 import platform
 import re
 import sys
+import threading
 import time
 import warnings
 
@@ -62,7 +92,34 @@ DEFAULTS = {
     "order": "batch_outer",
     "max_seconds": "0",
     "batch": "8",
+    # train / brax_ppo / table3_4
+    "algo": "mmpo",
+    "runs": "12",
+    "num_envs": "16",
+    "iterations": "2",
+    "total_steps": "1000000",
+    "steps_per_iter": "",
+    "epochs": "",
+    "minibatch_size": "",
+    "inner": "0",
+    "ppo_task": "halfcheetah",
+    "ppo_envs": "2048",
+    "ppo_unroll": "20",
+    "ppo_minibatches": "32",
+    "ppo_batch": "512",
+    "ppo_epochs": "8",
+    "ppo_iterations": "4",
+    "ppo_sides": "brax,ours",
+    "brax_evals": "3",
+    "brax_steps": "0",
+    "concurrency": "1",
+    "seeds": "6",
+    "sweep_args": "",
+    "hard_seconds": "0",
 }
+
+
+MODES = ("raw", "solver", "train", "brax_ppo", "ours_ppo", "table3_4")
 
 
 def parse_flags(argv):
@@ -344,19 +401,655 @@ def solver_table(rows):
     return "\n".join(lines)
 
 
+# =========================================================================== results file (new modes)
+
+SECTIONS = ("train", "brax_ppo", "ours_ppo_same_config", "table3_4")
+
+
+def _jsonable(x):
+    """numpy / jax scalars and arrays -> plain JSON values (non-finite floats -> None)."""
+    if isinstance(x, dict):
+        return {str(k): _jsonable(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [_jsonable(v) for v in x]
+    if isinstance(x, (bool, np.bool_)):
+        return bool(x)
+    if isinstance(x, (int, np.integer)):
+        return int(x)
+    if isinstance(x, (float, np.floating)):
+        return float(x) if np.isfinite(x) else None
+    if hasattr(x, "shape") and hasattr(x, "dtype"):
+        a = np.asarray(x)
+        return _jsonable(a.item() if a.ndim == 0 else a.tolist())
+    return x
+
+
+class ResultsDoc:
+    """<out>/<card>-throughput.json (+ .md, + latest.json), merged with what the directory holds.
+
+    Top level: device (device_kind), date, jax_version, env, runs (one line per invocation) and one
+    dict per section {task: entry}. `set()` replaces one task's entry and rewrites all three files
+    at once (under a lock: the watchdog thread may write too).
+    """
+
+    def __init__(self, out, flags):
+        os.makedirs(out, exist_ok=True)
+        self.out = out
+        self.json_path = os.path.join(out, f"{card_name()}-throughput.json")
+        self.md_path = os.path.join(out, f"{card_name()}-throughput.md")
+        self.latest_path = os.path.join(out, "latest.json")
+        self.lock = threading.RLock()
+        doc = {}
+        if os.path.exists(self.json_path):
+            try:
+                with open(self.json_path) as f:
+                    doc = json.load(f)
+            except (OSError, ValueError) as err:  # keep the unreadable file aside, start anew
+                os.replace(self.json_path, self.json_path + ".unreadable")
+                print(f"warning: {self.json_path} unreadable ({err}); moved aside", flush=True)
+        env = environment_info()
+        doc.update({"device": env["device_kind"], "date": datetime.date.today().isoformat(),
+                    "jax_version": jax.__version__, "env": env})
+        doc.setdefault("invocations", []).append({"argv": sys.argv[1:], "flags": flags,
+                                                  "started": _now()})
+        self.doc = doc
+
+    def set(self, section, task, entry):
+        with self.lock:
+            entry = dict(entry, measured_at=_now())
+            self.doc.setdefault(section, {})[task] = _jsonable(entry)
+            self.write()
+
+    def note(self, text):
+        with self.lock:
+            self.doc["invocations"][-1].setdefault("notes", []).append(text)
+            self.write()
+
+    def write(self):
+        with self.lock:
+            text = json.dumps(self.doc, indent=1, allow_nan=False)
+            for path in (self.json_path, self.latest_path):
+                with open(path + ".tmp", "w") as f:
+                    f.write(text)
+                os.replace(path + ".tmp", path)
+            with open(self.md_path + ".tmp", "w") as f:
+                f.write(throughput_markdown(self.doc))
+            os.replace(self.md_path + ".tmp", self.md_path)
+
+
+def _now():
+    return datetime.datetime.now().isoformat(timespec="seconds")
+
+
+def _f(x, fmt):
+    return "" if x is None else format(x, fmt)
+
+
+def throughput_markdown(doc):
+    """The results file as markdown tables, one per section present."""
+    out = [f"# Throughput on {doc['device']} (jax {doc['jax_version']}, {doc['date']})\n"]
+    for inv in doc.get("invocations", [])[-3:]:
+        out.append(f"- `python -m experiments.bench {' '.join(inv['argv'])}` ({inv['started']})")
+    tr = doc.get("train", {})
+    if tr:
+        out += ["", "## train: training loop vs raw MJX stepping at the same batch", "",
+                "| task | algo | runs x envs = batch | raw steps/s | train steps/s | ratio | raw ms/step | "
+                "train compile s | raw compile s | note |", "|---|---|---|---:|---:|---:|---:|---:|---:|---|"]
+        for task, r in tr.items():
+            out.append(f"| {task} | {r.get('algo', '')} | {r.get('runs', '')} x {r.get('num_envs', '')} = "
+                       f"{r.get('batch', '')} | {_f(r.get('raw_sps'), ',.0f')} | {_f(r.get('train_sps'), ',.0f')} | "
+                       f"{_f(r.get('ratio'), '.2f')} | {_f(r.get('step_latency_ms'), '.2f')} | "
+                       f"{_f(r.get('compile_s'), '.1f')} | {_f(r.get('raw_compile_s'), '.1f')} | "
+                       f"{(r.get('error') or '')[:80]} |")
+    ppo = [("brax_ppo", t, r) for t, r in doc.get("brax_ppo", {}).items()]
+    ppo += [("ours_ppo_same_config", t, r) for t, r in doc.get("ours_ppo_same_config", {}).items()]
+    if ppo:
+        out += ["", "## PPO at brax's halfcheetah sizes (training env steps/s, compile and evaluation excluded)",
+                "", "| trainer | task | envs | steps/s | compile s | to first eval / first chunk s | note |",
+                "|---|---|---:|---:|---:|---:|---|"]
+        for side, task, r in ppo:
+            first = r.get("time_to_first_eval_s", r.get("time_to_first_chunk_s"))
+            out.append(f"| {side} | {task} | {r.get('num_envs', '')} | {_f(r.get('sps'), ',.0f')} | "
+                       f"{_f(r.get('compile_s'), '.1f')} | {_f(first, '.1f')} | {(r.get('error') or '')[:80]} |")
+        b = doc.get("brax_ppo", {}).get("halfcheetah", {}).get("sps")
+        o = doc.get("ours_ppo_same_config", {}).get("halfcheetah", {}).get("sps")
+        if b and o:
+            out.append(f"\nours / brax on halfcheetah: {o / b:.2f} (target >= 2)")
+    t34 = doc.get("table3_4", {})
+    if t34:
+        out += ["", "## table3_4: the Table 3.4 protocol end to end (subprocesses, compile included)", "",
+                "| task | total_steps | wall s | compile s | run s | eval s | projected wall s (1e6 steps) | note |",
+                "|---|---:|---:|---:|---:|---:|---:|---|"]
+        for task, r in t34.items():
+            if task == "_total":
+                continue
+            out.append(f"| {task} | {r.get('total_steps', '')} | {_f(r.get('wall_s'), '.1f')} | "
+                       f"{_f(r.get('compile_s'), '.1f')} | {_f(r.get('run_s'), '.1f')} | {_f(r.get('eval_s'), '.1f')} | "
+                       f"{_f(r.get('projected_wall_s'), '.1f')} | {(r.get('error') or '')[:80]} |")
+        tot = t34.get("_total")
+        if tot:
+            kind = "MEASURED" if tot.get("measured") else "PROJECTED (not measured)"
+            out.append(f"\ntable3_4_wall_s = {_f(tot.get('table3_4_wall_s'), '.1f')} s ({kind}; "
+                       f"{tot.get('tasks_done')}/{tot.get('tasks_planned')} tasks, concurrency "
+                       f"{tot.get('concurrency')}, total_steps {tot.get('total_steps')}); measured wall of this "
+                       f"invocation {_f(tot.get('measured_wall_s'), '.1f')} s")
+    return "\n".join(out) + "\n"
+
+
+# =========================================================================== time budget
+
+class Budget:
+    """Soft limit: `allows(kind)` is False once max_seconds passed, or when the longest measurement of
+    `kind` so far would end past it. Hard limit: a watchdog thread records the running measurement in
+    the results file and ends the process with exit status 3."""
+
+    def __init__(self, max_seconds, hard_seconds=0.0, doc=None):
+        self.start = time.time()
+        self.limit = float(max_seconds)
+        self.longest = {}
+        self.current = None
+        self.doc = doc
+        if hard_seconds and float(hard_seconds) > 0:
+            timer = threading.Timer(float(hard_seconds), self._abort)
+            timer.daemon = True
+            timer.start()
+
+    def elapsed(self):
+        return time.time() - self.start
+
+    def allows(self, kind):
+        if not self.limit:
+            return True
+        return self.elapsed() + self.longest.get(kind, 0.0) <= self.limit
+
+    def begin(self, kind, what):
+        self.current = (kind, what, time.time())
+
+    def end(self):
+        kind, _, t0 = self.current
+        self.longest[kind] = max(self.longest.get(kind, 0.0), time.time() - t0)
+        self.current = None
+
+    def _abort(self):
+        what = self.current[1] if self.current else "nothing"
+        msg = f"hard_seconds reached at {self.elapsed():.0f} s while running {what}; process ended"
+        print(msg, flush=True)
+        try:
+            if self.doc is not None:
+                self.doc.note(msg)
+        finally:
+            os._exit(3)
+
+
+# =========================================================================== train mode
+
+def _opt(env):
+    if hasattr(env, "sys"):
+        return {"iterations": int(env.sys.opt.iterations), "ls_iterations": int(env.sys.opt.ls_iterations)}
+    return None
+
+
+def _single_ls(flags):
+    vals = _ints_or_default(flags["ls_iterations"])
+    if len(vals) != 1:
+        raise SystemExit("train / brax_ppo / table3_4 take one ls_iterations value (or default)")
+    return vals[0]
+
+
+def run_hparams(algo, runs):
+    """[runs] stacked Hyperparams: mmpo alternates Table 3.4's two points (2 configs x runs/2 seeds)."""
+    from mmpo_jax.config import default_hparams
+
+    if algo == "mmpo":
+        points = [default_hparams("mmpo", eps=0.015, beta=None), default_hparams("mmpo", eps=0.02, beta=-0.003)]
+    else:
+        points = [default_hparams(algo)]
+    hps = [points[i % len(points)].as_arrays() for i in range(runs)]
+    return jax.tree.map(lambda *x: jnp.stack(x), *hps)
+
+
+def time_training(static, env, hps, iterations, repeats, seed=0):
+    """Compile and time `jit(vmap(trainer.run))` over R runs (hps has a leading axis R).
+
+    Returns init_s, lower_s, compile_s (lower + XLA compile), first_call_s, steady_s (list),
+    best_s, sps = R * steps_per_iter * iterations / best_s, finite (metrics of the last call).
+    """
+    from mmpo_jax.train import make_trainer
+
+    runs = int(jax.tree.leaves(hps)[0].shape[0])
+    trainer = make_trainer(static, env)
+    keys = jax.vmap(jax.random.PRNGKey)(jnp.arange(seed, seed + runs))
+    t0 = time.perf_counter()
+    states = _block(jax.jit(jax.vmap(trainer.init))(hps, keys))
+    init_s = time.perf_counter() - t0
+    run = jax.jit(jax.vmap(trainer.run, (0, 0, None)), static_argnums=2)
+    t0 = time.perf_counter()
+    lowered = run.lower(states, hps, iterations)
+    lower_s = time.perf_counter() - t0
+    compiled = lowered.compile()
+    compile_s = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    states, metrics = _block(compiled(states, hps))
+    first_s = time.perf_counter() - t0
+    times = []
+    for _ in range(max(repeats, 1)):
+        t0 = time.perf_counter()
+        states, metrics = _block(compiled(states, hps))
+        times.append(time.perf_counter() - t0)
+    best = min(times)
+    nan = np.asarray(metrics["nan"])
+    return {"init_s": init_s, "lower_s": lower_s, "compile_s": compile_s, "first_call_s": first_s,
+            "steady_s": times, "best_s": best, "sps": runs * static.steps_per_iter * iterations / best,
+            "nan_runs": int(np.sum(nan[:, -1] > 0)), "runs": runs}
+
+
+def time_raw(env, batch, steps, repeats, seed=0):
+    """bench_raw_one with `lower().compile()` timed apart (raw_compile_s) from the calls."""
+    key = _key(seed)
+    run = make_raw_runner(env, batch, steps)
+    state = _block(initial_batch(env, batch, key))
+    t0 = time.perf_counter()
+    compiled = run.lower(state, key).compile()
+    compile_s = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    state, total = _block(compiled(state, jax.random.fold_in(key, 0)))
+    first_s = time.perf_counter() - t0
+    times = []
+    for i in range(max(repeats, 1)):
+        t0 = time.perf_counter()
+        state, total = _block(compiled(state, jax.random.fold_in(key, i + 1)))
+        times.append(time.perf_counter() - t0)
+    best = min(times)
+    return {"compile_s": compile_s, "first_call_s": first_s, "steady_s": times, "best_s": best,
+            "sps": batch * steps / best, "step_latency_ms": 1e3 * best / steps,
+            "finite": bool(np.isfinite(float(total)))}
+
+
+def time_inner_raw(env, batch, steps, repeats, seed=0):
+    """brax's own `env.step` (no time limit, no auto-reset): what our wrapper's reset per step costs."""
+    benv = env.brax_env
+    step = jax.vmap(benv.step)
+
+    def run(state, key):
+        def body(s, k):
+            a = jax.random.uniform(k, (batch, env.action_size), minval=-1.0, maxval=1.0)
+            s = step(s, a)
+            return s, s.reward
+        state, rewards = jax.lax.scan(body, state, jax.random.split(key, steps))
+        return state, jnp.sum(rewards)
+
+    key = _key(seed)
+    one = jax.jit(benv.reset)(key)
+    state = jax.tree.map(lambda x: jnp.broadcast_to(x, (batch, *x.shape)), one)
+    t0 = time.perf_counter()
+    compiled = jax.jit(run).lower(state, key).compile()
+    compile_s = time.perf_counter() - t0
+    _block(compiled(state, key))
+    times = []
+    for i in range(max(repeats, 1)):
+        t0 = time.perf_counter()
+        _block(compiled(state, jax.random.fold_in(key, i + 1)))
+        times.append(time.perf_counter() - t0)
+    best = min(times)
+    return {"inner_sps": batch * steps / best, "inner_step_latency_ms": 1e3 * best / steps,
+            "inner_compile_s": compile_s}
+
+
+def train_static(flags, task, algo=None, **over):
+    from mmpo_jax.config import default_static
+
+    algo = algo or flags["algo"]
+    kw = {"num_envs": int(flags["num_envs"]), "total_steps": int(float(flags["total_steps"]))}
+    for k in ("steps_per_iter", "epochs", "minibatch_size"):
+        if flags[k]:
+            kw[k] = int(flags[k])
+    kw.update(over)
+    return default_static(algo, task, **kw)
+
+
+def bench_train_task(flags, task):
+    """One task of `train`: raw stepping then the training loop at the same batch and sequential steps."""
+    ls = _single_ls(flags)
+    static = train_static(flags, task)
+    runs, iterations, repeats = int(flags["runs"]), int(flags["iterations"]), int(flags["repeats"])
+    batch = runs * static.num_envs
+    seq_steps = static.rollout_length * iterations
+    row = {"algo": static.algo, "runs": runs, "num_envs": static.num_envs, "batch": batch,
+           "iterations": iterations, "steps_per_iter": static.steps_per_iter,
+           "rollout_length": static.rollout_length, "epochs": static.epochs,
+           "minibatch_size": static.minibatch_size, "sequential_env_steps": seq_steps,
+           "ls_iterations": ls, "repeats": repeats}
+    try:
+        if task == "point_mass":
+            env = envs.make(task, episode_length=static.episode_length)
+        else:
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore")
+                env = envs.make(task, episode_length=static.episode_length, ls_iterations=ls)
+        row["opt"] = _opt(env)
+        raw = time_raw(env, batch, seq_steps, repeats)
+        row.update({"raw_sps": raw["sps"], "step_latency_ms": raw["step_latency_ms"],
+                    "raw_compile_s": raw["compile_s"], "raw_first_call_s": raw["first_call_s"],
+                    "raw_steady_s": raw["steady_s"], "raw_finite": raw["finite"]})
+        if flags["inner"] == "1" and hasattr(env, "brax_env"):
+            row.update(time_inner_raw(env, batch, seq_steps, repeats))
+            row["auto_reset_cost"] = 1.0 - raw["sps"] / row["inner_sps"]
+        tr = time_training(static, env, run_hparams(static.algo, runs), iterations, repeats)
+        row.update({"train_sps": tr["sps"], "compile_s": tr["compile_s"], "lower_s": tr["lower_s"],
+                    "init_s": tr["init_s"], "train_first_call_s": tr["first_call_s"],
+                    "train_steady_s": tr["steady_s"], "nan_runs": tr["nan_runs"],
+                    "ratio": tr["sps"] / raw["sps"],
+                    "train_s_per_iteration": tr["best_s"] / iterations,
+                    "env_share_est": min(1.0, (raw["best_s"] / iterations) / (tr["best_s"] / iterations))})
+    except Exception as err:  # recorded; the other tasks go on
+        row["error"] = f"{type(err).__name__}: {err}"[:2000]
+    return row
+
+
+def _free_memory():
+    import gc
+
+    gc.collect()
+    jax.clear_caches()
+
+
+def run_train(flags, doc, budget):
+    for task in task_list(flags["tasks"]):
+        if not budget.allows("train"):
+            print(f"max_seconds: train {task} not started ({budget.elapsed():.0f} s elapsed)", flush=True)
+            doc.note(f"train {task} skipped by max_seconds at {budget.elapsed():.0f} s")
+            continue
+        budget.begin("train", f"train {task}")
+        t0 = time.perf_counter()
+        row = bench_train_task(flags, task)
+        row["wall_s"] = time.perf_counter() - t0
+        budget.end()
+        doc.set("train", task, row)
+        _free_memory()
+        if "error" in row:
+            print(f"train {task:26s} ERROR {row['error'][:300]}", flush=True)
+        else:
+            print(f"train {task:26s} batch {row['batch']:6d}  raw {row['raw_sps']:12,.0f}  train "
+                  f"{row['train_sps']:12,.0f} steps/s  ratio {row['ratio']:.2f}  compile {row['compile_s']:.1f} s"
+                  f"  ({row['wall_s']:.0f} s)", flush=True)
+
+
+# =========================================================================== brax PPO vs ours
+
+def _device_put_replicated(x, devices):
+    """What jax.device_put_replicated did (removed in jax 0.11): every leaf stacked len(devices)
+    times along a new leading axis, one slice on each device (the layout `jax.pmap` takes)."""
+    devices = list(devices)
+    mesh = jax.sharding.Mesh(np.array(devices), ("replica",))
+    sharding = jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec("replica"))
+    return jax.tree.map(lambda a: jax.device_put(jnp.stack([jnp.asarray(a)] * len(devices)), sharding), x)
+
+
+def ensure_device_put_replicated():
+    """Install `_device_put_replicated` as jax.device_put_replicated where jax lacks it (brax 0.14's
+    trainers call it). Returns True when the shim was installed."""
+    try:
+        getattr(jax, "device_put_replicated")
+        return False
+    except AttributeError:
+        jax.device_put_replicated = _device_put_replicated
+        return True
+
+
+def brax_ppo_config(flags):
+    """brax's PPO keyword arguments: its halfcheetah configuration (brax training notebook) with
+    num_evals small; num_timesteps = 2 epochs of one training step each unless brax_steps is set."""
+    n_envs, unroll = int(flags["ppo_envs"]), int(flags["ppo_unroll"])
+    mb, bs, epochs = int(flags["ppo_minibatches"]), int(flags["ppo_batch"]), int(flags["ppo_epochs"])
+    evals = int(flags["brax_evals"])
+    per_training_step = bs * unroll * mb
+    epochs_after_init = max(evals - 1, 1)
+    steps = int(float(flags["brax_steps"])) or per_training_step * epochs_after_init
+    return dict(num_timesteps=steps, num_evals=max(evals, 1), run_evals=evals > 0, reward_scaling=1.0,
+                episode_length=1000, normalize_observations=True, action_repeat=1, unroll_length=unroll,
+                num_minibatches=mb, num_updates_per_batch=epochs, discounting=0.97, learning_rate=3e-4,
+                entropy_cost=1e-2, num_envs=n_envs, batch_size=bs, seed=1)
+
+
+def ours_ppo_static(flags, task):
+    """This library's ppo at brax's sizes: N envs, T = N x unroll, K = T / minibatches, epochs."""
+    n_envs, unroll = int(flags["ppo_envs"]), int(flags["ppo_unroll"])
+    t = n_envs * unroll
+    iters = int(flags["ppo_iterations"])
+    return train_static(flags, task, algo="ppo", num_envs=n_envs, steps_per_iter=t,
+                        minibatch_size=t // int(flags["ppo_minibatches"]), epochs=int(flags["ppo_epochs"]),
+                        normalize_obs=True, scale_reward=False, total_steps=max(t * iters * 10, t))
+
+
+def bench_brax_ppo(flags, task):
+    from brax import envs as brax_envs
+    from brax.training.agents.ppo import train as brax_ppo_train
+
+    cfg = brax_ppo_config(flags)
+    row = {"config": dict(cfg), "num_envs": cfg["num_envs"],
+           "shim_installed": ensure_device_put_replicated()}
+    ls = _single_ls(flags)
+    calls = []
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            env = brax_envs.get_environment(task, backend="mjx")
+        envs._set_solver_options(env, None, ls)
+        row["opt"] = {"iterations": int(env.sys.opt.iterations), "ls_iterations": int(env.sys.opt.ls_iterations)}
+        t_start = time.perf_counter()
+
+        def progress(step, metrics):
+            calls.append({"t_s": time.perf_counter() - t_start, "step": int(step),
+                          **{k: float(np.asarray(v)) for k, v in metrics.items() if np.asarray(v).size == 1}})
+
+        brax_ppo_train.train(environment=env, progress_fn=progress, **cfg)
+        row["wall_s"] = time.perf_counter() - t_start
+    except Exception as err:
+        row["error"] = f"{type(err).__name__}: {err}"[:2000]
+    row["progress"] = calls
+    trained = [c for c in calls if "training/sps" in c]
+    if trained:
+        row["sps"] = trained[-1]["training/sps"]  # the last epoch: compile is in the first
+        row["sps_first_epoch"] = trained[0]["training/sps"]
+        row["steady_epochs"] = len(trained) - 1
+        per_epoch = cfg["num_timesteps"] / max(cfg["num_evals"] - 1, 1)
+        if len(trained) > 1:
+            row["compile_s"] = per_epoch / trained[0]["training/sps"] - per_epoch / row["sps"]
+        else:
+            row["note"] = "one training epoch: its sps includes compile (use brax_evals >= 3)"
+        row["time_to_first_training_metrics_s"] = trained[0]["t_s"]
+    if calls:
+        row["time_to_first_eval_s"] = calls[0]["t_s"]
+        evals = [c for c in calls if "eval/episode_reward" in c]
+        if evals:
+            row["eval_episode_reward"] = evals[-1]["eval/episode_reward"]
+    return row
+
+
+def bench_ours_ppo(flags, task):
+    static = ours_ppo_static(flags, task)
+    ls = _single_ls(flags)
+    row = {"num_envs": static.num_envs, "steps_per_iter": static.steps_per_iter,
+           "minibatch_size": static.minibatch_size, "epochs": static.epochs,
+           "iterations": int(flags["ppo_iterations"]), "normalize_obs": static.normalize_obs,
+           "scale_reward": static.scale_reward, "ls_iterations": ls}
+    t_start = time.perf_counter()
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            env = envs.make(task, ls_iterations=ls) if task != "point_mass" else envs.make(task)
+        row["opt"] = _opt(env)
+        tr = time_training(static, env, run_hparams("ppo", 1), int(flags["ppo_iterations"]),
+                           int(flags["repeats"]))
+        row.update({"sps": tr["sps"], "compile_s": tr["compile_s"], "lower_s": tr["lower_s"],
+                    "init_s": tr["init_s"], "first_call_s": tr["first_call_s"], "steady_s": tr["steady_s"],
+                    "nan_runs": tr["nan_runs"],
+                    "time_to_first_chunk_s": tr["init_s"] + tr["compile_s"] + tr["first_call_s"]})
+    except Exception as err:
+        row["error"] = f"{type(err).__name__}: {err}"[:2000]
+    row["wall_s"] = time.perf_counter() - t_start
+    return row
+
+
+def run_ppo(flags, doc, budget, sides=None):
+    task = flags["ppo_task"]
+    sides = sides or [s for s in flags["ppo_sides"].split(",") if s]
+    for side in sides:
+        section = {"brax": "brax_ppo", "ours": "ours_ppo_same_config"}[side]
+        if not budget.allows(section):
+            print(f"max_seconds: {section} {task} not started", flush=True)
+            doc.note(f"{section} {task} skipped by max_seconds at {budget.elapsed():.0f} s")
+            continue
+        budget.begin(section, f"{section} {task}")
+        row = bench_brax_ppo(flags, task) if side == "brax" else bench_ours_ppo(flags, task)
+        budget.end()
+        doc.set(section, task, row)
+        _free_memory()
+        if "error" in row:
+            print(f"{section} {task} ERROR {row['error'][:300]}", flush=True)
+        else:
+            print(f"{section:22s} {task} {row.get('sps', float('nan')):12,.0f} env steps/s  compile "
+                  f"{row.get('compile_s', float('nan')):.1f} s  wall {row.get('wall_s', float('nan')):.0f} s",
+                  flush=True)
+
+
+# =========================================================================== table 3.4 end to end
+
+FULL_TOTAL_STEPS = 1_000_000
+
+
+def sweep_command(flags, task, out):
+    words = ["preset=table3.4", f"env={task}", f"total_steps={int(float(flags['total_steps']))}",
+             f"num_envs={int(flags['num_envs'])}", f"seeds={int(flags['seeds'])}", f"out={out}", "progress=on"]
+    words += [w for w in flags["sweep_args"].split(";") if w]
+    return [sys.executable, "-m", "experiments.sweep", *words]
+
+
+def _sweep_timing(out, task):
+    """(compile_s, run_s, env_steps, eval_s) summed over the groups' part files of one task."""
+    from experiments.files import load_npz
+
+    parts = os.path.join(out, "parts")
+    tot = np.zeros(4)
+    for name in sorted(os.listdir(parts)):
+        if name.startswith(f"{task}__") and name.endswith(".npz"):
+            tot += np.asarray(load_npz(os.path.join(parts, name))["timing"], np.float64)
+    return tot.tolist()
+
+
+def run_table3_4(flags, doc, budget):
+    """Sweep subprocesses, `concurrency` at a time; each gets XLA_PYTHON_CLIENT_MEM_FRACTION 0.9/N and a
+    hard timeout at the budget's end. Records per-task wall times and the total."""
+    import subprocess
+    import tempfile
+
+    tasks = task_list(flags["tasks"])
+    conc = max(1, int(flags["concurrency"]))
+    total_steps = int(float(flags["total_steps"]))
+    root = tempfile.mkdtemp(prefix="table3_4-", dir=flags["out"])
+    env = dict(os.environ, XLA_PYTHON_CLIENT_MEM_FRACTION=f"{0.9 / conc:.3f}")
+    limit = float(flags["max_seconds"]) or float("inf")
+    pending, running, done = list(tasks), {}, []
+    t_start = time.perf_counter()
+    while pending or running:
+        while pending and len(running) < conc and budget.allows("table3_4_none"):
+            task = pending.pop(0)
+            out = os.path.join(root, task)
+            cmd = sweep_command(flags, task, out)
+            log = open(os.path.join(root, f"{task}.log"), "w")
+            proc = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, env=env)
+            running[task] = (proc, time.perf_counter(), out, log, cmd)
+            print(f"table3_4: started {task} ({len(running)} running)", flush=True)
+        if pending and not budget.allows("table3_4_none") and not running:
+            for task in pending:
+                doc.set("table3_4", task, {"error": "not started: max_seconds", "total_steps": total_steps})
+            pending = []
+        time.sleep(0.5)
+        for task in list(running):
+            proc, t0, out, log, cmd = running[task]
+            over = budget.elapsed() > limit + 1e-9 and limit < float("inf")
+            if proc.poll() is None and not over:
+                continue
+            if proc.poll() is None:
+                proc.terminate()
+                try:
+                    proc.wait(30)
+                except subprocess.TimeoutExpired:
+                    proc.kill()
+                    proc.wait()
+            log.close()
+            wall = time.perf_counter() - t0
+            del running[task]
+            row = {"wall_s": wall, "total_steps": total_steps, "returncode": proc.returncode,
+                   "command": " ".join(cmd[1:]), "concurrency": conc, "log": os.path.join(root, f"{task}.log")}
+            if proc.returncode == 0:
+                try:
+                    c, r, steps, e = _sweep_timing(out, task)
+                    row.update({"compile_s": c, "run_s": r, "env_steps": steps, "eval_s": e})
+                    f = FULL_TOTAL_STEPS / total_steps
+                    row["projected_wall_s"] = wall + r * (f - 1.0)
+                    row["projected"] = total_steps != FULL_TOTAL_STEPS
+                    done.append(row)
+                except Exception as err:
+                    row["error"] = f"timing unreadable: {type(err).__name__}: {err}"
+            else:
+                with open(row["log"]) as fh:
+                    tail = fh.read()[-600:]
+                row["error"] = ("killed at max_seconds" if over else f"exit {proc.returncode}") + f": {tail}"
+            doc.set("table3_4", task, row)
+            print(f"table3_4: {task} finished in {wall:.0f} s (rc {proc.returncode})", flush=True)
+    wall = time.perf_counter() - t_start
+    f = FULL_TOTAL_STEPS / total_steps
+    measured = total_steps == FULL_TOTAL_STEPS and len(done) == len(tasks) and len(tasks) == len(envs.NAMES)
+    extra = sum(r["run_s"] for r in done) * (f - 1.0) / conc
+    total = {"measured_wall_s": wall, "tasks_planned": len(tasks), "tasks_done": len(done),
+             "concurrency": conc, "total_steps": total_steps, "seeds": int(flags["seeds"]),
+             "num_envs": int(flags["num_envs"]), "measured": measured}
+    if measured:
+        total["table3_4_wall_s"] = wall
+    elif done:
+        # projection: this wall time, run time scaled to 1e6 steps (spread over `conc` slots), and the
+        # missing tasks at the mean projected wall of the finished ones, also over `conc` slots
+        missing = len(envs.NAMES) - len(done)
+        mean_proj = float(np.mean([r["projected_wall_s"] for r in done]))
+        total["table3_4_wall_s"] = wall + extra + missing * mean_proj / conc
+        total["projected"] = True
+        total["projection"] = ("PROJECTED, not measured: measured wall + sum(run_s) x (1e6/total_steps - 1) / "
+                               "concurrency + missing tasks x mean projected task wall / concurrency")
+    doc.set("table3_4", "_total", total)
+
+
 def main(argv=None):
     mode, flags = parse_flags(sys.argv[1:] if argv is None else argv)
     print(f"jax {jax.__version__} on {jax.devices()[0].device_kind} ({jax.devices()[0].platform})",
           flush=True)
-    rec = Recorder(flags["out"], mode, flags)
-    if mode == "raw":
-        run_raw(flags, rec)
-    elif mode == "solver":
-        run_solver(flags, rec)
-    else:
-        raise SystemExit(f"unknown mode {mode!r}; use raw or solver")
-    print(f"\nwrote {rec.json_path} and {rec.md_path}\n")
-    print(rec.markdown(), flush=True)
+    modes = [m for m in mode.split(",") if m]
+    bad = [m for m in modes if m not in MODES]
+    if bad or not modes:
+        raise SystemExit(f"unknown mode {bad or mode!r}; use one of {', '.join(MODES)} (comma-joined)")
+    if modes in (["raw"], ["solver"]):
+        rec = Recorder(flags["out"], mode, flags)
+        (run_raw if mode == "raw" else run_solver)(flags, rec)
+        print(f"\nwrote {rec.json_path} and {rec.md_path}\n")
+        print(rec.markdown(), flush=True)
+        return
+    if "raw" in modes or "solver" in modes:
+        raise SystemExit("raw and solver run alone (their own files)")
+    doc = ResultsDoc(flags["out"], flags)
+    doc.write()
+    budget = Budget(flags["max_seconds"], flags["hard_seconds"], doc)
+    for m in modes:
+        if m == "train":
+            run_train(flags, doc, budget)
+        elif m == "brax_ppo":
+            run_ppo(flags, doc, budget)
+        elif m == "ours_ppo":
+            run_ppo(flags, doc, budget, sides=["ours"])
+        elif m == "table3_4":
+            run_table3_4(flags, doc, budget)
+    doc.note(f"finished at {budget.elapsed():.0f} s")
+    print(f"\nwrote {doc.json_path}, {doc.md_path} and {doc.latest_path} ({budget.elapsed():.0f} s)\n")
+    print(throughput_markdown(doc.doc), flush=True)
 
 
 if __name__ == "__main__":
