@@ -13,7 +13,7 @@ import pytest
 from mmpo_jax import config
 from mmpo_jax.config import ALGOS
 from mmpo_jax.evaluate import make_evaluate, make_random_baseline
-from mmpo_jax.train import make_train, make_trainer
+from mmpo_jax.train import make_train
 
 TOY_STEPS = 40 * 512
 

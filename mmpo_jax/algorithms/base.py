@@ -87,6 +87,19 @@ def minibatch_epochs(body: Callable, carry: Any, batch_size: int, minibatch_size
     return jax.lax.scan(epoch, carry, jax.random.split(key, epochs))
 
 
+def minibatch_update(minibatch: Callable, static) -> Callable:
+    """update(state, batch, hp, key, progress) applying `minibatch(state, mb: Batch, hp) -> (state, info)`
+    over `static.epochs` shuffled passes of `static.minibatch_size`; info averaged over all minibatches."""
+
+    def update(state: AlgoState, batch: Batch, hp, key: jax.Array, progress: jax.Array):
+        del progress
+        body = lambda s, idx: minibatch(s, take(batch, idx), hp)  # noqa: E731
+        state, info = minibatch_epochs(body, state, batch.obs.shape[0], static.minibatch_size, static.epochs, key)
+        return state, jax.tree.map(jnp.mean, info)
+
+    return update
+
+
 def tree_all_finite(tree: Any) -> jax.Array:
     """True when every leaf of the pytree is finite."""
     leaves = [jnp.all(jnp.isfinite(x)) for x in jax.tree.leaves(tree)]

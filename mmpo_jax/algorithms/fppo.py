@@ -11,7 +11,6 @@ from __future__ import annotations
 from typing import NamedTuple
 
 import jax
-import jax.numpy as jnp
 
 from mmpo_jax import losses
 from mmpo_jax.algorithms import base
@@ -50,11 +49,4 @@ def make(static, nets: Networks) -> base.Algorithm:
         new = state.replace(policy=policy, value=value, opt=FPPOOpt(opt_pi, opt_v))
         return new, {"loss_objective": neg_obj, "divergence": info.divergence, "loss_value": l_v}
 
-    def update(state: base.AlgoState, batch: base.Batch, hp, key, progress):
-        del progress
-        body = lambda s, idx: minibatch(s, base.take(batch, idx), hp)  # noqa: E731
-        state, info = base.minibatch_epochs(body, state, batch.obs.shape[0], static.minibatch_size,
-                                            static.epochs, key)
-        return state, jax.tree.map(jnp.mean, info)
-
-    return base.Algorithm(init, update)
+    return base.Algorithm(init, base.minibatch_update(minibatch, static))

@@ -77,11 +77,4 @@ def make(static, nets: Networks) -> base.Algorithm:
                 "ent_ramp_active": ent_info.active.astype(jnp.float32)}
         return new, info
 
-    def update(state: base.AlgoState, batch: base.Batch, hp, key, progress):
-        del progress
-        body = lambda s, idx: minibatch(s, base.take(batch, idx), hp)  # noqa: E731
-        state, info = base.minibatch_epochs(body, state, batch.obs.shape[0], static.minibatch_size,
-                                            static.epochs, key)
-        return state, jax.tree.map(jnp.mean, info)
-
-    return base.Algorithm(init, update)
+    return base.Algorithm(init, base.minibatch_update(minibatch, static))
