@@ -47,7 +47,9 @@ Flags of train / brax_ppo / table3_4
   num_envs (16), iterations (2, per timed chunk), total_steps (1e6: sets the iteration count the
   trainer anneals over; table3_4: steps per run), steps_per_iter / epochs / minibatch_size
   (default: the algorithm's), repeats (steady calls, best taken), ls_iterations (one value or
-  default), inner (1: also time brax's own env.step without our time limit / auto-reset).
+  default), inner (1: also time brax's own env.step without our time limit / auto-reset),
+  compile_workers (0: compile then time, task by task; K: K threads compile the tasks ahead
+  while the main thread times the ready ones -- far shorter wall time, timings beside compiles).
 - ppo_task (halfcheetah), ppo_envs (2048), ppo_unroll (20), ppo_minibatches (32), ppo_batch
   (512), ppo_epochs (8), brax_evals (3: brax's first epoch then holds compile, its second is the
   steady one), brax_steps (0 = 2 epochs of one brax training step each), ppo_iterations (4).
@@ -116,6 +118,7 @@ DEFAULTS = {
     "seeds": "6",
     "sweep_args": "",
     "hard_seconds": "0",
+    "compile_workers": "0",
 }
 
 
@@ -608,11 +611,11 @@ def run_hparams(algo, runs):
     return jax.tree.map(lambda *x: jnp.stack(x), *hps)
 
 
-def time_training(static, env, hps, iterations, repeats, seed=0):
-    """Compile and time `jit(vmap(trainer.run))` over R runs (hps has a leading axis R).
+def prepare_training(static, env, hps, iterations, seed=0):
+    """Init states and the compiled `jit(vmap(trainer.run))` over R runs (hps has a leading axis R).
 
-    Returns init_s, lower_s, compile_s (lower + XLA compile), first_call_s, steady_s (list),
-    best_s, sps = R * steps_per_iter * iterations / best_s, finite (metrics of the last call).
+    Timings: init_s (jit of the vmapped init, its compile included), lower_s (tracing) and
+    compile_s (lower + XLA compile, `lower().compile()`).
     """
     from mmpo_jax.train import make_trainer
 
@@ -628,6 +631,14 @@ def time_training(static, env, hps, iterations, repeats, seed=0):
     lower_s = time.perf_counter() - t0
     compiled = lowered.compile()
     compile_s = time.perf_counter() - t0
+    return {"compiled": compiled, "states": states, "hps": hps, "runs": runs, "iterations": iterations,
+            "steps_per_iter": static.steps_per_iter,
+            "timing": {"init_s": init_s, "lower_s": lower_s, "compile_s": compile_s}}
+
+
+def measure_training(prep, repeats):
+    """First call, then `repeats` steady calls (best taken); sps = R * T * iterations / best_s."""
+    compiled, states, hps = prep.pop("compiled"), prep.pop("states"), prep["hps"]
     t0 = time.perf_counter()
     states, metrics = _block(compiled(states, hps))
     first_s = time.perf_counter() - t0
@@ -638,19 +649,29 @@ def time_training(static, env, hps, iterations, repeats, seed=0):
         times.append(time.perf_counter() - t0)
     best = min(times)
     nan = np.asarray(metrics["nan"])
-    return {"init_s": init_s, "lower_s": lower_s, "compile_s": compile_s, "first_call_s": first_s,
-            "steady_s": times, "best_s": best, "sps": runs * static.steps_per_iter * iterations / best,
-            "nan_runs": int(np.sum(nan[:, -1] > 0)), "runs": runs}
+    return {**prep["timing"], "first_call_s": first_s, "steady_s": times, "best_s": best,
+            "sps": prep["runs"] * prep["steps_per_iter"] * prep["iterations"] / best,
+            "nan_runs": int(np.sum(nan[:, -1] > 0)), "runs": prep["runs"]}
 
 
-def time_raw(env, batch, steps, repeats, seed=0):
-    """bench_raw_one with `lower().compile()` timed apart (raw_compile_s) from the calls."""
+def time_training(static, env, hps, iterations, repeats, seed=0):
+    """prepare_training then measure_training."""
+    return measure_training(prepare_training(static, env, hps, iterations, seed), repeats)
+
+
+def prepare_raw(env, batch, steps, seed=0):
+    """Initial batch and the compiled raw runner; `lower().compile()` timed as compile_s."""
     key = _key(seed)
     run = make_raw_runner(env, batch, steps)
     state = _block(initial_batch(env, batch, key))
     t0 = time.perf_counter()
     compiled = run.lower(state, key).compile()
-    compile_s = time.perf_counter() - t0
+    return {"compiled": compiled, "state": state, "key": key, "batch": batch, "steps": steps,
+            "compile_s": time.perf_counter() - t0}
+
+
+def measure_raw(prep, repeats):
+    compiled, state, key = prep.pop("compiled"), prep.pop("state"), prep["key"]
     t0 = time.perf_counter()
     state, total = _block(compiled(state, jax.random.fold_in(key, 0)))
     first_s = time.perf_counter() - t0
@@ -660,9 +681,14 @@ def time_raw(env, batch, steps, repeats, seed=0):
         state, total = _block(compiled(state, jax.random.fold_in(key, i + 1)))
         times.append(time.perf_counter() - t0)
     best = min(times)
-    return {"compile_s": compile_s, "first_call_s": first_s, "steady_s": times, "best_s": best,
-            "sps": batch * steps / best, "step_latency_ms": 1e3 * best / steps,
+    return {"compile_s": prep["compile_s"], "first_call_s": first_s, "steady_s": times, "best_s": best,
+            "sps": prep["batch"] * prep["steps"] / best, "step_latency_ms": 1e3 * best / prep["steps"],
             "finite": bool(np.isfinite(float(total)))}
+
+
+def time_raw(env, batch, steps, repeats, seed=0):
+    """bench_raw_one with `lower().compile()` timed apart (compile_s) from the calls."""
+    return measure_raw(prepare_raw(env, batch, steps, seed), repeats)
 
 
 def time_inner_raw(env, batch, steps, repeats, seed=0):
@@ -707,71 +733,143 @@ def train_static(flags, task, algo=None, **over):
     return default_static(algo, task, **kw)
 
 
-def bench_train_task(flags, task):
-    """One task of `train`: raw stepping then the training loop at the same batch and sequential steps."""
-    ls = _single_ls(flags)
-    static = train_static(flags, task)
-    runs, iterations, repeats = int(flags["runs"]), int(flags["iterations"]), int(flags["repeats"])
-    batch = runs * static.num_envs
-    seq_steps = static.rollout_length * iterations
-    row = {"algo": static.algo, "runs": runs, "num_envs": static.num_envs, "batch": batch,
-           "iterations": iterations, "steps_per_iter": static.steps_per_iter,
-           "rollout_length": static.rollout_length, "epochs": static.epochs,
-           "minibatch_size": static.minibatch_size, "sequential_env_steps": seq_steps,
-           "ls_iterations": ls, "repeats": repeats}
+def _train_row(flags, static):
+    runs, iterations = int(flags["runs"]), int(flags["iterations"])
+    return {"algo": static.algo, "runs": runs, "num_envs": static.num_envs, "batch": runs * static.num_envs,
+            "iterations": iterations, "steps_per_iter": static.steps_per_iter,
+            "rollout_length": static.rollout_length, "epochs": static.epochs,
+            "minibatch_size": static.minibatch_size,
+            "sequential_env_steps": static.rollout_length * iterations,
+            "ls_iterations": _single_ls(flags), "repeats": int(flags["repeats"])}
+
+
+def prepare_train_task(flags, task):
+    """Everything of one `train` task that compiles: env, raw runner, inner runner, training program.
+    Returns (row so far, prepared programs or None after an error); never raises."""
+    row, t0 = {}, time.perf_counter()
     try:
+        static = train_static(flags, task)
+        row = _train_row(flags, static)
         if task == "point_mass":
             env = envs.make(task, episode_length=static.episode_length)
         else:
-            with warnings.catch_warnings():
-                warnings.simplefilter("ignore")
-                env = envs.make(task, episode_length=static.episode_length, ls_iterations=ls)
+            env = envs.make(task, episode_length=static.episode_length, ls_iterations=row["ls_iterations"])
         row["opt"] = _opt(env)
-        raw = time_raw(env, batch, seq_steps, repeats)
+        prep = {"env": env,
+                "raw": prepare_raw(env, row["batch"], row["sequential_env_steps"]),
+                "train": prepare_training(static, env, run_hparams(static.algo, row["runs"]), row["iterations"])}
+        row["prepare_s"] = time.perf_counter() - t0
+        return row, prep
+    except Exception as err:  # recorded; the other tasks go on
+        row["error"] = f"{type(err).__name__}: {err}"[:2000]
+        row["prepare_s"] = time.perf_counter() - t0
+        return row, None
+
+
+def measure_train_task(flags, row, prep):
+    """Time the prepared programs of one task into `row` (raw first, then the training loop)."""
+    repeats = row["repeats"]
+    try:
+        raw = measure_raw(prep["raw"], repeats)
         row.update({"raw_sps": raw["sps"], "step_latency_ms": raw["step_latency_ms"],
                     "raw_compile_s": raw["compile_s"], "raw_first_call_s": raw["first_call_s"],
                     "raw_steady_s": raw["steady_s"], "raw_finite": raw["finite"]})
-        if flags["inner"] == "1" and hasattr(env, "brax_env"):
-            row.update(time_inner_raw(env, batch, seq_steps, repeats))
+        if flags["inner"] == "1" and hasattr(prep["env"], "brax_env"):
+            row.update(time_inner_raw(prep["env"], row["batch"], row["sequential_env_steps"], repeats))
             row["auto_reset_cost"] = 1.0 - raw["sps"] / row["inner_sps"]
-        tr = time_training(static, env, run_hparams(static.algo, runs), iterations, repeats)
+        tr = measure_training(prep["train"], repeats)
+        n = row["iterations"]
         row.update({"train_sps": tr["sps"], "compile_s": tr["compile_s"], "lower_s": tr["lower_s"],
                     "init_s": tr["init_s"], "train_first_call_s": tr["first_call_s"],
                     "train_steady_s": tr["steady_s"], "nan_runs": tr["nan_runs"],
-                    "ratio": tr["sps"] / raw["sps"],
-                    "train_s_per_iteration": tr["best_s"] / iterations,
-                    "env_share_est": min(1.0, (raw["best_s"] / iterations) / (tr["best_s"] / iterations))})
-    except Exception as err:  # recorded; the other tasks go on
+                    "ratio": tr["sps"] / raw["sps"], "train_s_per_iteration": tr["best_s"] / n,
+                    "env_share_est": min(1.0, raw["best_s"] / tr["best_s"])})
+    except Exception as err:
         row["error"] = f"{type(err).__name__}: {err}"[:2000]
     return row
 
 
-def _free_memory():
+def bench_train_task(flags, task):
+    """One task of `train`, serially: prepare (compile) then measure."""
+    row, prep = prepare_train_task(flags, task)
+    return row if prep is None else measure_train_task(flags, row, prep)
+
+
+def _free_memory(clear=True):
     import gc
 
     gc.collect()
-    jax.clear_caches()
+    if clear:
+        jax.clear_caches()
+
+
+def _print_train(task, row):
+    if "error" in row:
+        print(f"train {task:26s} ERROR {row['error'][:300]}", flush=True)
+    else:
+        print(f"train {task:26s} batch {row['batch']:6d}  raw {row['raw_sps']:12,.0f}  train "
+              f"{row['train_sps']:12,.0f} steps/s  ratio {row['ratio']:.2f}  compile {row['compile_s']:.1f} s"
+              f"  ({row['wall_s']:.0f} s)", flush=True)
 
 
 def run_train(flags, doc, budget):
-    for task in task_list(flags["tasks"]):
-        if not budget.allows("train"):
-            print(f"max_seconds: train {task} not started ({budget.elapsed():.0f} s elapsed)", flush=True)
-            doc.note(f"train {task} skipped by max_seconds at {budget.elapsed():.0f} s")
+    """Serial (compile_workers=0): per task compile then time. Pipelined (compile_workers=K): K threads
+    compile the tasks in order while the main thread times each one as soon as it is ready; the row
+    then says how many compiles ran beside its timing (background_compiles) -- XLA compiles on the
+    host, the timed programs run on the device."""
+    tasks = task_list(flags["tasks"])
+    workers = int(flags["compile_workers"])
+    if workers <= 0:
+        for task in tasks:
+            if not budget.allows("train"):
+                print(f"max_seconds: train {task} not started ({budget.elapsed():.0f} s elapsed)", flush=True)
+                doc.note(f"train {task} skipped by max_seconds at {budget.elapsed():.0f} s")
+                continue
+            budget.begin("train", f"train {task}")
+            t0 = time.perf_counter()
+            row = bench_train_task(flags, task)
+            row["wall_s"] = time.perf_counter() - t0
+            row["compile_workers"] = 0
+            budget.end()
+            doc.set("train", task, row)
+            _free_memory()
+            _print_train(task, row)
+        return
+    from concurrent.futures import ThreadPoolExecutor, TimeoutError as FutureTimeout
+
+    pool = ThreadPoolExecutor(workers, thread_name_prefix="bench-compile")
+    futures = {t: pool.submit(prepare_train_task, flags, t) for t in tasks}
+    limit = float(flags["max_seconds"])
+    for task in tasks:
+        fut = futures[task]
+        wait = None if not limit else max(limit - budget.elapsed(), 0.0)
+        budget.current = ("wait", f"train {task} (waiting for its compile)", time.time())
+        try:
+            row, prep = fut.result(timeout=wait)
+        except FutureTimeout:
+            budget.current = None
+            fut.cancel()
+            doc.set("train", task, {"error": f"not measured: still compiling at max_seconds ({budget.elapsed():.0f} s)"})
+            print(f"max_seconds: train {task} not measured (compile unfinished)", flush=True)
             continue
-        budget.begin("train", f"train {task}")
+        budget.current = None
+        if prep is not None and not budget.allows("train_measure"):
+            doc.set("train", task, {**row, "error": f"compiled but not timed: max_seconds ({budget.elapsed():.0f} s)"})
+            continue
+        budget.begin("train_measure", f"train {task}")
         t0 = time.perf_counter()
-        row = bench_train_task(flags, task)
-        row["wall_s"] = time.perf_counter() - t0
+        row["background_compiles"] = sum(f.running() for f in futures.values())
+        if prep is not None:
+            row = measure_train_task(flags, row, prep)
+        row["background_compiles_after"] = sum(f.running() for f in futures.values())
+        row["compile_workers"] = workers
+        row["wall_s"] = row.get("prepare_s", 0.0) + time.perf_counter() - t0
         budget.end()
+        del prep
         doc.set("train", task, row)
-        _free_memory()
-        if "error" in row:
-            print(f"train {task:26s} ERROR {row['error'][:300]}", flush=True)
-        else:
-            print(f"train {task:26s} batch {row['batch']:6d}  raw {row['raw_sps']:12,.0f}  train "
-                  f"{row['train_sps']:12,.0f} steps/s  ratio {row['ratio']:.2f}  compile {row['compile_s']:.1f} s"
-                  f"  ({row['wall_s']:.0f} s)", flush=True)
+        _free_memory(clear=False)
+        _print_train(task, row)
+    pool.shutdown(wait=False, cancel_futures=True)
 
 
 # =========================================================================== brax PPO vs ours
@@ -1035,6 +1133,8 @@ def main(argv=None):
         return
     if "raw" in modes or "solver" in modes:
         raise SystemExit("raw and solver run alone (their own files)")
+    for cat in (DeprecationWarning, FutureWarning):  # brax / MJX deprecations, also in compile threads
+        warnings.filterwarnings("ignore", category=cat)
     doc = ResultsDoc(flags["out"], flags)
     doc.write()
     budget = Budget(flags["max_seconds"], flags["hard_seconds"], doc)
