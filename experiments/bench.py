@@ -51,8 +51,10 @@ Flags of train / brax_ppo / table3_4
   compile_workers (0: compile then time, task by task; K: K threads compile the tasks ahead
   while the main thread times the ready ones -- far shorter wall time, timings beside compiles).
 - ppo_task (halfcheetah), ppo_envs (2048), ppo_unroll (20), ppo_minibatches (32), ppo_batch
-  (512), ppo_epochs (8), brax_evals (3: brax's first epoch then holds compile, its second is the
-  steady one), brax_steps (0 = 2 epochs of one brax training step each), ppo_iterations (4).
+  (512), ppo_epochs (8), brax_evals (brax's num_evals, 3: its first training epoch holds the
+  compile, the second is the steady one), brax_run_evals (1; 0: brax's progress_fn still gets the
+  training metrics, no evaluation runs), brax_steps (0 = one brax training step per epoch),
+  ppo_iterations (4, per timed chunk of ours).
 - concurrency (1), sweep_args (extra sweep words, `;`-separated), seeds (6).
 - max_seconds: no measurement starts after this wall time, nor one whose expected length
   (the longest of its kind so far) would pass it; hard_seconds: a watchdog records what was
@@ -113,6 +115,7 @@ DEFAULTS = {
     "ppo_iterations": "4",
     "ppo_sides": "brax,ours",
     "brax_evals": "3",
+    "brax_run_evals": "1",
     "brax_steps": "0",
     "concurrency": "1",
     "seeds": "6",
@@ -539,6 +542,27 @@ def throughput_markdown(doc):
     return "\n".join(out) + "\n"
 
 
+# =========================================================================== compile counter
+
+_COMPILES = []  # (perf_counter at the end, seconds) of every XLA backend compile in this process
+
+
+def _on_event(event, duration, **_):
+    if event.endswith("backend_compile_duration"):
+        _COMPILES.append((time.perf_counter(), float(duration)))
+
+
+def install_compile_counter():
+    """Count XLA compiles (jax.monitoring): a timed call that compiled is not steady state."""
+    if not getattr(install_compile_counter, "done", False):
+        jax.monitoring.register_event_duration_secs_listener(_on_event)
+        install_compile_counter.done = True
+
+
+def compiles_between(t0, t1):
+    return sum(1 for t, _ in _COMPILES if t0 <= t <= t1)
+
+
 # =========================================================================== time budget
 
 class Budget:
@@ -642,7 +666,7 @@ def measure_training(prep, repeats):
     t0 = time.perf_counter()
     states, metrics = _block(compiled(states, hps))
     first_s = time.perf_counter() - t0
-    times = []
+    times, t_steady = [], time.perf_counter()
     for _ in range(max(repeats, 1)):
         t0 = time.perf_counter()
         states, metrics = _block(compiled(states, hps))
@@ -650,6 +674,7 @@ def measure_training(prep, repeats):
     best = min(times)
     nan = np.asarray(metrics["nan"])
     return {**prep["timing"], "first_call_s": first_s, "steady_s": times, "best_s": best,
+            "compiles_in_steady_calls": compiles_between(t_steady, time.perf_counter()),
             "sps": prep["runs"] * prep["steps_per_iter"] * prep["iterations"] / best,
             "nan_runs": int(np.sum(nan[:, -1] > 0)), "runs": prep["runs"]}
 
@@ -782,6 +807,7 @@ def measure_train_task(flags, row, prep):
         row.update({"train_sps": tr["sps"], "compile_s": tr["compile_s"], "lower_s": tr["lower_s"],
                     "init_s": tr["init_s"], "train_first_call_s": tr["first_call_s"],
                     "train_steady_s": tr["steady_s"], "nan_runs": tr["nan_runs"],
+                    "compiles_in_steady_calls": tr["compiles_in_steady_calls"],
                     "ratio": tr["sps"] / raw["sps"], "train_s_per_iteration": tr["best_s"] / n,
                     "env_share_est": min(1.0, raw["best_s"] / tr["best_s"])})
     except Exception as err:
@@ -874,12 +900,17 @@ def run_train(flags, doc, budget):
 
 # =========================================================================== brax PPO vs ours
 
-def _device_put_replicated(x, devices):
+def _device_put_replicated(x, devices, axis_name="i"):
     """What jax.device_put_replicated did (removed in jax 0.11): every leaf stacked len(devices)
-    times along a new leading axis, one slice on each device (the layout `jax.pmap` takes)."""
+    times along a new leading axis, one slice on each device (the layout `jax.pmap` takes).
+
+    The sharding is the one jax's pmap gives its outputs, NamedSharding over a mesh whose axis is
+    the pmap's axis name: brax pmaps with axis_name 'i', and an input laid out under another axis
+    name makes its pmapped training epoch compile again on the second call (seen on jax 0.10).
+    """
     devices = list(devices)
-    mesh = jax.sharding.Mesh(np.array(devices), ("replica",))
-    sharding = jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec("replica"))
+    mesh = jax.sharding.Mesh(np.array(devices), (axis_name,))
+    sharding = jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec(axis_name))
     return jax.tree.map(lambda a: jax.device_put(jnp.stack([jnp.asarray(a)] * len(devices)), sharding), x)
 
 
@@ -899,11 +930,11 @@ def brax_ppo_config(flags):
     num_evals small; num_timesteps = 2 epochs of one training step each unless brax_steps is set."""
     n_envs, unroll = int(flags["ppo_envs"]), int(flags["ppo_unroll"])
     mb, bs, epochs = int(flags["ppo_minibatches"]), int(flags["ppo_batch"]), int(flags["ppo_epochs"])
-    evals = int(flags["brax_evals"])
+    evals = max(int(flags["brax_evals"]), 1)
     per_training_step = bs * unroll * mb
     epochs_after_init = max(evals - 1, 1)
     steps = int(float(flags["brax_steps"])) or per_training_step * epochs_after_init
-    return dict(num_timesteps=steps, num_evals=max(evals, 1), run_evals=evals > 0, reward_scaling=1.0,
+    return dict(num_timesteps=steps, num_evals=evals, run_evals=flags["brax_run_evals"] == "1", reward_scaling=1.0,
                 episode_length=1000, normalize_observations=True, action_repeat=1, unroll_length=unroll,
                 num_minibatches=mb, num_updates_per_batch=epochs, discounting=0.97, learning_rate=3e-4,
                 entropy_cost=1e-2, num_envs=n_envs, batch_size=bs, seed=1)
@@ -948,6 +979,10 @@ def bench_brax_ppo(flags, task):
     trained = [c for c in calls if "training/sps" in c]
     if trained:
         row["sps"] = trained[-1]["training/sps"]  # the last epoch: compile is in the first
+        if len(trained) > 1:  # XLA compiles inside the last epoch (0 = steady); evaluation excluded
+            t_end = trained[-1]["t_s"] + t_start
+            t_begin = t_end - trained[-1]["training/walltime"] + trained[-2]["training/walltime"]
+            row["compiles_in_last_epoch"] = compiles_between(t_begin, t_end)
         row["sps_first_epoch"] = trained[0]["training/sps"]
         row["steady_epochs"] = len(trained) - 1
         per_epoch = cfg["num_timesteps"] / max(cfg["num_evals"] - 1, 1)
@@ -981,7 +1016,7 @@ def bench_ours_ppo(flags, task):
                            int(flags["repeats"]))
         row.update({"sps": tr["sps"], "compile_s": tr["compile_s"], "lower_s": tr["lower_s"],
                     "init_s": tr["init_s"], "first_call_s": tr["first_call_s"], "steady_s": tr["steady_s"],
-                    "nan_runs": tr["nan_runs"],
+                    "nan_runs": tr["nan_runs"], "compiles_in_steady_calls": tr["compiles_in_steady_calls"],
                     "time_to_first_chunk_s": tr["init_s"] + tr["compile_s"] + tr["first_call_s"]})
     except Exception as err:
         row["error"] = f"{type(err).__name__}: {err}"[:2000]
@@ -1135,6 +1170,7 @@ def main(argv=None):
         raise SystemExit("raw and solver run alone (their own files)")
     for cat in (DeprecationWarning, FutureWarning):  # brax / MJX deprecations, also in compile threads
         warnings.filterwarnings("ignore", category=cat)
+    install_compile_counter()
     doc = ResultsDoc(flags["out"], flags)
     doc.write()
     budget = Budget(flags["max_seconds"], flags["hard_seconds"], doc)
