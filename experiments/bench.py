@@ -1079,7 +1079,9 @@ def run_table3_4(flags, doc, budget):
     tasks = task_list(flags["tasks"])
     conc = max(1, int(flags["concurrency"]))
     total_steps = int(float(flags["total_steps"]))
-    root = tempfile.mkdtemp(prefix="table3_4-", dir=flags["out"])
+    root = tempfile.mkdtemp(prefix="table3_4-")  # run directories (checkpoints) stay out of `out`
+    logs = os.path.join(flags["out"], "table3_4-logs")
+    os.makedirs(logs, exist_ok=True)
     env = dict(os.environ, XLA_PYTHON_CLIENT_MEM_FRACTION=f"{0.9 / conc:.3f}")
     limit = float(flags["max_seconds"]) or float("inf")
     pending, running, done = list(tasks), {}, []
@@ -1089,7 +1091,7 @@ def run_table3_4(flags, doc, budget):
             task = pending.pop(0)
             out = os.path.join(root, task)
             cmd = sweep_command(flags, task, out)
-            log = open(os.path.join(root, f"{task}.log"), "w")
+            log = open(os.path.join(logs, f"{task}.log"), "w")
             proc = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, env=env)
             running[task] = (proc, time.perf_counter(), out, log, cmd)
             print(f"table3_4: started {task} ({len(running)} running)", flush=True)
@@ -1113,8 +1115,8 @@ def run_table3_4(flags, doc, budget):
             log.close()
             wall = time.perf_counter() - t0
             del running[task]
-            row = {"wall_s": wall, "total_steps": total_steps, "returncode": proc.returncode,
-                   "command": " ".join(cmd[1:]), "concurrency": conc, "log": os.path.join(root, f"{task}.log")}
+            row = {"task": task, "wall_s": wall, "total_steps": total_steps, "returncode": proc.returncode,
+                   "command": " ".join(cmd[1:]), "concurrency": conc, "log": os.path.join(logs, f"{task}.log"), "run_dir": out}
             if proc.returncode == 0:
                 try:
                     c, r, steps, e = _sweep_timing(out, task)
@@ -1143,7 +1145,7 @@ def run_table3_4(flags, doc, budget):
     elif done:
         # projection: this wall time, run time scaled to 1e6 steps (spread over `conc` slots), and the
         # missing tasks at the mean projected wall of the finished ones, also over `conc` slots
-        missing = len(envs.NAMES) - len(done)
+        missing = len([t for t in envs.NAMES if t not in {r["task"] for r in done}])
         mean_proj = float(np.mean([r["projected_wall_s"] for r in done]))
         total["table3_4_wall_s"] = wall + extra + missing * mean_proj / conc
         total["projected"] = True

@@ -1,0 +1,116 @@
+"""experiments.bench's throughput modes at tiny sizes on CPU: train (keys, ratio, merged results
+file, latest.json, a failing task recorded while the others go on), ours_ppo, the brax PPO
+configuration and the jax.device_put_replicated shim, the time budget, the sweep command."""
+
+import json
+import os
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from experiments import bench
+
+TINY_TRAIN = ["runs=2", "num_envs=4", "steps_per_iter=32", "minibatch_size=16", "epochs=1", "iterations=2",
+              "repeats=1", "total_steps=1024"]
+TINY_PPO = ["ppo_task=point_mass", "ppo_envs=4", "ppo_unroll=8", "ppo_minibatches=2", "ppo_epochs=1",
+            "ppo_iterations=2", "repeats=1"]
+TRAIN_KEYS = ("raw_sps", "train_sps", "ratio", "batch", "compile_s", "step_latency_ms", "raw_compile_s",
+              "train_first_call_s", "train_steady_s")
+
+
+def _load(out):
+    with open(os.path.join(out, "cpu-throughput.json")) as f:
+        return json.load(f)
+
+
+def test_train_and_ours_ppo_merge_into_one_file(tmp_path):
+    out = str(tmp_path)
+    bench.main(["train", "tasks=point_mass,no_such_task", f"out={out}", *TINY_TRAIN])
+    doc = _load(out)
+    assert doc["device"] == jax.devices()[0].device_kind and doc["jax_version"] == jax.__version__
+    assert doc["date"]
+    row = doc["train"]["point_mass"]
+    for k in TRAIN_KEYS:
+        assert k in row, k
+    assert row["batch"] == 8 and row["sequential_env_steps"] == 2 * 32 // 4
+    assert row["ratio"] == pytest.approx(row["train_sps"] / row["raw_sps"])
+    assert row["raw_sps"] > 0 and row["train_sps"] > 0 and row["nan_runs"] == 0
+    assert row["compiles_in_steady_calls"] == 0
+    assert "error" not in row
+    assert "unknown task" in doc["train"]["no_such_task"]["error"]  # recorded, point_mass still measured
+
+    bench.main(["ours_ppo", f"out={out}", *TINY_PPO])
+    doc2 = _load(out)
+    assert doc2["train"]["point_mass"] == row  # merged, not overwritten
+    ours = doc2["ours_ppo_same_config"]["point_mass"]
+    assert ours["sps"] > 0 and ours["steps_per_iter"] == 32 and ours["minibatch_size"] == 16
+    assert ours["time_to_first_chunk_s"] >= ours["compile_s"]
+    assert len(doc2["invocations"]) == 2
+    with open(os.path.join(out, "latest.json")) as f:
+        assert json.load(f) == doc2
+    md = open(os.path.join(out, "cpu-throughput.md")).read()
+    assert "| point_mass | mmpo | 2 x 4 = 8 |" in md and "ours_ppo_same_config" in md
+    assert len(bench._COMPILES) > 0  # the compile counter sees XLA compiles
+
+
+def test_train_pipelined_compiles_and_max_seconds(tmp_path):
+    out = str(tmp_path)
+    bench.main(["train", "tasks=point_mass", "compile_workers=1", f"out={out}", *TINY_TRAIN])
+    row = _load(out)["train"]["point_mass"]
+    assert row["compile_workers"] == 1 and row["train_sps"] > 0 and "background_compiles" in row
+    # max_seconds already spent: nothing new starts, the skip is noted
+    bench.main(["train", "tasks=inverted_pendulum", "max_seconds=1e-9", f"out={out}", *TINY_TRAIN])
+    doc = _load(out)
+    assert "inverted_pendulum" not in doc["train"]
+    assert any("skipped by max_seconds" in n for n in doc["invocations"][-1]["notes"])
+
+
+def test_budget():
+    b = bench.Budget(max_seconds=100.0)
+    assert b.allows("x")
+    b.longest["x"] = 1000.0  # the longest measurement of this kind would pass the limit
+    assert not b.allows("x") and b.allows("y")
+    assert bench.Budget(max_seconds=0).allows("x")  # 0 = no limit
+
+
+def test_device_put_replicated_shim(monkeypatch):
+    tree = {"a": jnp.arange(3.0), "b": 0, "c": (jnp.ones((2, 2)),)}
+    devices = jax.local_devices()[:1]
+    rep = bench._device_put_replicated(tree, devices)
+    assert rep["a"].shape == (1, 3) and rep["b"].shape == (1,) and rep["c"][0].shape == (1, 2, 2)
+    np.testing.assert_array_equal(np.asarray(rep["a"][0]), np.arange(3.0))
+    # the layout brax's pmapped functions (axis 'i') give back: feeding it again must not recompile
+    f = jax.pmap(lambda t: jax.tree.map(lambda v: v + 1, t), axis_name="i")
+    out = f(rep)
+    assert out["a"].sharding == rep["a"].sharding
+    assert rep["a"].addressable_shards[0].data.squeeze(0).shape == (3,)  # brax's _unpmap
+    monkeypatch.delattr(jax, "device_put_replicated", raising=False)
+    assert bench.ensure_device_put_replicated() is True
+    assert jax.device_put_replicated is bench._device_put_replicated
+    assert bench.ensure_device_put_replicated() is False  # present now: left alone
+
+
+def test_ppo_configs_match_brax_halfcheetah():
+    _, flags = bench.parse_flags(["brax_ppo"])
+    cfg = bench.brax_ppo_config(flags)
+    assert (cfg["num_envs"], cfg["unroll_length"], cfg["num_minibatches"], cfg["batch_size"],
+            cfg["num_updates_per_batch"]) == (2048, 20, 32, 512, 8)
+    assert cfg["normalize_observations"] and cfg["reward_scaling"] == 1.0 and cfg["episode_length"] == 1000
+    assert cfg["num_evals"] == 3 and cfg["run_evals"]
+    assert cfg["num_timesteps"] == 2 * 512 * 20 * 32  # one training step in each of the 2 epochs
+    static = bench.ours_ppo_static(flags, "halfcheetah")
+    assert (static.algo, static.num_envs, static.steps_per_iter, static.minibatch_size, static.epochs) == \
+        ("ppo", 2048, 2048 * 20, 2048 * 20 // 32, 8)
+    assert static.normalize_obs and not static.scale_reward and static.rollout_length == 20
+
+
+def test_sweep_command_and_flags():
+    _, flags = bench.parse_flags(["table3_4", "total_steps=1e5", "num_envs=32", "sweep_args=epochs=2;progress=off"])
+    cmd = bench.sweep_command(flags, "hopper", "/tmp/x")
+    assert cmd[1:3] == ["-m", "experiments.sweep"]
+    assert {"preset=table3.4", "env=hopper", "total_steps=100000", "num_envs=32", "seeds=6", "out=/tmp/x",
+            "epochs=2"} <= set(cmd)
+    with pytest.raises(SystemExit):
+        bench.parse_flags(["train", "bogus=1"])
