@@ -48,8 +48,10 @@ Flags of train / brax_ppo / table3_4
   trainer anneals over; table3_4: steps per run), steps_per_iter / epochs / minibatch_size
   (default: the algorithm's), repeats (steady calls, best taken), ls_iterations (one value or
   default), inner (1: also time brax's own env.step without our time limit / auto-reset),
-  compile_workers (0: compile then time, task by task; K: K threads compile the tasks ahead
-  while the main thread times the ready ones -- far shorter wall time, timings beside compiles).
+  compile_workers (0: compile then time, task by task; K: K threads compile the train tasks from
+  the start of the process -- also during modes listed before train, e.g. `brax_ppo,train` --
+  while the main thread times what is ready: far shorter wall time; every row then records
+  `background_compiles`, the compiles running beside its timing).
 - ppo_task (halfcheetah), ppo_envs (2048), ppo_unroll (20), ppo_minibatches (32), ppo_batch
   (512), ppo_epochs (8), brax_evals (brax's num_evals, 3: its first training epoch holds the
   compile, the second is the steady one), brax_run_evals (1; 0: brax's progress_fn still gets the
@@ -821,12 +823,31 @@ def bench_train_task(flags, task):
     return row if prep is None else measure_train_task(flags, row, prep)
 
 
+_PIPELINE = {}  # the train mode's compile pool, once started: {"pool", "futures"}
+
+
 def _free_memory(clear=True):
     import gc
 
     gc.collect()
-    if clear:
+    if clear and not _PIPELINE:  # never clear jax's caches under a compiling thread
         jax.clear_caches()
+
+
+def start_train_compiles(flags):
+    """Submit every train task's compile to `compile_workers` threads (started early, the compiles
+    overlap whatever runs before the train mode's turn: e.g. `brax_ppo,train`)."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    if not _PIPELINE:
+        pool = ThreadPoolExecutor(int(flags["compile_workers"]), thread_name_prefix="bench-compile")
+        _PIPELINE.update(pool=pool, futures={t: pool.submit(prepare_train_task, flags, t)
+                                             for t in task_list(flags["tasks"])})
+    return _PIPELINE
+
+
+def background_compiles():
+    return sum(f.running() for f in _PIPELINE.get("futures", {}).values())
 
 
 def _print_train(task, row):
@@ -861,10 +882,10 @@ def run_train(flags, doc, budget):
             _free_memory()
             _print_train(task, row)
         return
-    from concurrent.futures import ThreadPoolExecutor, TimeoutError as FutureTimeout
+    from concurrent.futures import TimeoutError as FutureTimeout
 
-    pool = ThreadPoolExecutor(workers, thread_name_prefix="bench-compile")
-    futures = {t: pool.submit(prepare_train_task, flags, t) for t in tasks}
+    pipe = start_train_compiles(flags)
+    futures = pipe["futures"]
     limit = float(flags["max_seconds"])
     for task in tasks:
         fut = futures[task]
@@ -884,10 +905,10 @@ def run_train(flags, doc, budget):
             continue
         budget.begin("train_measure", f"train {task}")
         t0 = time.perf_counter()
-        row["background_compiles"] = sum(f.running() for f in futures.values())
+        row["background_compiles"] = background_compiles()
         if prep is not None:
             row = measure_train_task(flags, row, prep)
-        row["background_compiles_after"] = sum(f.running() for f in futures.values())
+        row["background_compiles_after"] = background_compiles()
         row["compile_workers"] = workers
         row["wall_s"] = row.get("prepare_s", 0.0) + time.perf_counter() - t0
         budget.end()
@@ -895,7 +916,8 @@ def run_train(flags, doc, budget):
         doc.set("train", task, row)
         _free_memory(clear=False)
         _print_train(task, row)
-    pool.shutdown(wait=False, cancel_futures=True)
+    pipe["pool"].shutdown(wait=False, cancel_futures=True)
+    _PIPELINE.clear()
 
 
 # =========================================================================== brax PPO vs ours
@@ -1034,7 +1056,9 @@ def run_ppo(flags, doc, budget, sides=None):
             doc.note(f"{section} {task} skipped by max_seconds at {budget.elapsed():.0f} s")
             continue
         budget.begin(section, f"{section} {task}")
+        before = background_compiles()
         row = bench_brax_ppo(flags, task) if side == "brax" else bench_ours_ppo(flags, task)
+        row["background_compiles"] = [before, background_compiles()]  # train compiles running beside it
         budget.end()
         doc.set(section, task, row)
         _free_memory()
@@ -1176,6 +1200,8 @@ def main(argv=None):
     doc = ResultsDoc(flags["out"], flags)
     doc.write()
     budget = Budget(flags["max_seconds"], flags["hard_seconds"], doc)
+    if "train" in modes and int(flags["compile_workers"]) > 0:
+        start_train_compiles(flags)  # before the other modes: their run overlaps these compiles
     for m in modes:
         if m == "train":
             run_train(flags, doc, budget)
@@ -1186,6 +1212,8 @@ def main(argv=None):
         elif m == "table3_4":
             run_table3_4(flags, doc, budget)
     doc.note(f"finished at {budget.elapsed():.0f} s")
+    if _PIPELINE:  # train was not among the modes run to the end: drop unstarted compiles
+        _PIPELINE["pool"].shutdown(wait=False, cancel_futures=True)
     print(f"\nwrote {doc.json_path}, {doc.md_path} and {doc.latest_path} ({budget.elapsed():.0f} s)\n")
     print(throughput_markdown(doc.doc), flush=True)
 
