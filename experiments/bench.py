@@ -48,10 +48,10 @@ Flags of train / brax_ppo / table3_4
   trainer anneals over; table3_4: steps per run), steps_per_iter / epochs / minibatch_size
   (default: the algorithm's), repeats (steady calls, best taken), ls_iterations (one value or
   default), inner (1: also time brax's own env.step without our time limit / auto-reset),
-  compile_workers (0: compile then time, task by task; K: K threads compile the train tasks from
-  the start of the process -- also during modes listed before train, e.g. `brax_ppo,train` --
+  compile_workers (0: compile then time, task by task; K: K threads compile the train tasks
   while the main thread times what is ready: far shorter wall time; every row then records
-  `background_compiles`, the compiles running beside its timing).
+  `background_compiles`, the compiles running beside its timing), early_compiles (1: start
+  those compiles with the process, so they also overlap modes listed before train).
 - ppo_task (halfcheetah), ppo_envs (2048), ppo_unroll (20), ppo_minibatches (32), ppo_batch
   (512), ppo_epochs (8), brax_evals (brax's num_evals, 3: its first training epoch holds the
   compile, the second is the steady one), brax_run_evals (1; 0: brax's progress_fn still gets the
@@ -124,6 +124,7 @@ DEFAULTS = {
     "sweep_args": "",
     "hard_seconds": "0",
     "compile_workers": "0",
+    "early_compiles": "0",
 }
 
 
@@ -1200,7 +1201,7 @@ def main(argv=None):
     doc = ResultsDoc(flags["out"], flags)
     doc.write()
     budget = Budget(flags["max_seconds"], flags["hard_seconds"], doc)
-    if "train" in modes and int(flags["compile_workers"]) > 0:
+    if "train" in modes and int(flags["compile_workers"]) > 0 and flags["early_compiles"] == "1":
         start_train_compiles(flags)  # before the other modes: their run overlaps these compiles
     for m in modes:
         if m == "train":
