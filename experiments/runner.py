@@ -13,6 +13,7 @@ Test hook: MMPO_SWEEP_STOP_AFTER_CHUNKS=N acts like Ctrl-C right after the N-th 
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 import os
@@ -28,12 +29,15 @@ import jax.numpy as jnp
 import numpy as np
 
 from mmpo_jax.checkpoint import CheckpointError, Checkpointer
+from mmpo_jax import sharding
 from mmpo_jax.config import Hyperparams
 
 from experiments import files
 from experiments.sweep import NON_IDENTITY, SweepSpec, UsageError
 
 STOP_ENV = "MMPO_SWEEP_STOP_AFTER_CHUNKS"
+PROCESS_ENV = "MMPO_SWEEP_PROCESS"
+MERGE_TIMEOUT_ENV = "MMPO_SWEEP_MERGE_TIMEOUT"
 
 
 # --------------------------------------------------------------------------------- run directory
@@ -129,96 +133,209 @@ class Progress:
         print(text, flush=True)
 
 
+# ------------------------------------------------------------------------------------ placement
+
+@dataclasses.dataclass
+class Placement:
+    """This process's place in the sweep: the local devices its runs are sharded over and, with
+    several processes (hosts), its index; each group's flat runs axis is split over the processes."""
+    devices: list
+    process_index: int = 0
+    process_count: int = 1
+
+    @property
+    def multi(self) -> bool:
+        return self.process_count > 1
+
+    def share(self, n: int) -> range:
+        return sharding.split_runs(n, self.process_index, self.process_count)
+
+    def host_name(self, index: int | None = None) -> str:
+        return f"host{self.process_index if index is None else index}of{self.process_count}"
+
+
+def make_placement(spec: SweepSpec, environ=None) -> Placement:
+    """Start jax.distributed if asked (before any computation) and pick the devices; UsageError if
+    that fails. Test hook MMPO_SWEEP_PROCESS=i/n: act as process i of n without jax.distributed."""
+    env = os.environ if environ is None else environ
+    hook = env.get(PROCESS_ENV)
+    if hook:
+        try:
+            index, count = (int(x) for x in hook.split("/"))
+            sharding.split_runs(1, index, count)
+        except ValueError:
+            raise UsageError(f"{PROCESS_ENV}={hook!r}: expected INDEX/COUNT, e.g. 0/2") from None
+    elif sharding.distributed_requested(spec.distributed, env):
+        try:
+            index, count = sharding.initialize_distributed(env)
+        except Exception as e:  # jax raises ValueError/RuntimeError/XlaRuntimeError
+            raise UsageError(f"distributed={spec.distributed}: jax.distributed.initialize() failed "
+                             f"({type(e).__name__}: {e}); set JAX_COORDINATOR_ADDRESS, JAX_NUM_PROCESSES "
+                             f"and JAX_PROCESS_ID (docs/MULTI_GPU.md), or distributed=off") from None
+    else:
+        index, count = 0, 1
+    try:
+        devices = sharding.resolve_devices(spec.devices)
+    except ValueError as e:
+        raise UsageError(str(e)) from None
+    return Placement(devices, index, count)
+
+
+def host_part_path(out: str, task: str, group: str, index: int, count: int) -> str:
+    return os.path.join(out, "parts", f"{task}__{group}__host{index}of{count}.npz")
+
+
+def fold_part(flat: dict[str, np.ndarray], C: int, S: int) -> dict[str, np.ndarray]:
+    """A job's results over the flat runs axis (run i = config i // S, seed i % S) -> [C, S, ...]."""
+    return {k: (v.reshape((C, S) + v.shape[1:]) if k.startswith(("m/", "eval/")) else v)
+            for k, v in flat.items() if k != "runs"}
+
+
+def merge_host_parts(parts: list[dict[str, np.ndarray]], C: int, S: int) -> dict[str, np.ndarray]:
+    """Host parts (each: its runs' results and their flat indices under "runs") -> one part
+    [C, S, ...]. Every run must appear exactly once. Timing: the hosts ran side by side, so
+    compile, training and evaluation times are the slowest host's, env steps their sum."""
+    runs = np.concatenate([p["runs"] for p in parts])
+    if sorted(runs.tolist()) != list(range(C * S)):
+        raise ValueError(f"host parts cover runs {sorted(runs.tolist())}, expected 0..{C * S - 1} once each")
+    order = np.argsort(runs)
+    flat = {k: np.concatenate([p[k] for p in parts])[order]
+            for k in parts[0] if k.startswith(("m/", "eval/"))}
+    t = np.stack([p["timing"] for p in parts])
+    flat["timing"] = np.array([t[:, 0].max(), t[:, 1].max(), t[:, 2].sum(), t[:, 3].max()], np.float64)
+    flat["devices"] = np.array([sum(int(p["devices"][0]) for p in parts), len(parts)], np.int64)
+    return fold_part(flat, C, S)
+
+
 # ------------------------------------------------------------------------------------- one job
 
-def run_job(spec: SweepSpec, task: str, group, part_path: str, progress: Progress, stop: dict) -> dict:
-    """Train one group on one task ([configs, seeds] in one program), evaluate, write its part file."""
+def run_job(spec: SweepSpec, task: str, group, runs: range, ck_dir: str, progress: Progress, stop: dict,
+            devices: list) -> dict:
+    """Train runs `runs` (flat indices into configs x seeds) of one group on one task, evaluate them.
+
+    The runs form one vmapped program whose runs axis is sharded over `devices` (padded to a multiple
+    of their count by repeating runs; see mmpo_jax.sharding). Checkpoints hold only the real runs,
+    as [configs, seeds, ...] when `runs` is the whole group, else as [len(runs), ...].
+    Returns the flat results: m/<metric> [r, iterations], eval/<k> [r], timing, devices.
+    """
     from mmpo_jax.evaluate import make_evaluate
     from mmpo_jax.train import make_trainer
 
     static = spec.static_config(group, task)
     trainer = make_trainer(static)
-    C, S = len(group.points), len(spec.seeds)
-    hps = _stack_hparams(group.points)
-    keys = _seed_keys(spec.seeds, 0)
+    C, S, r = len(group.points), len(spec.seeds), len(runs)
+    cfg_of, seed_of = np.array([i // S for i in runs]), np.array([i % S for i in runs])
+    seeds = [spec.seeds[s] for s in seed_of]
+    lead = (C, S) if r == C * S else (r,)
     tag = f"{task}/{group.name}"
 
-    init = jax.jit(jax.vmap(jax.vmap(trainer.init, (None, 0)), (0, None)))
-    run = jax.jit(jax.vmap(jax.vmap(trainer.run, (0, None, None)), (0, 0, None)), static_argnums=2)
-    states = init(hps, keys)
-    metric_shapes = jax.eval_shape(lambda s, h: run(s, h, 1)[1], states, hps)
-    names = sorted(metric_shapes)
+    devs = devices[:min(len(devices), r)]  # fewer runs than devices: one run per device, no padding
+    D = len(devs)
+    sh = sharding.runs_sharding(sharding.runs_mesh(devs))
+    padded = sharding.padded_size(r, D)
+    hps = jax.device_put(sharding.pad(jax.tree.map(lambda x: x[cfg_of], _stack_hparams(group.points)), D), sh)
+    keys = jax.device_put(sharding.pad(_seed_keys(seeds, 0), D), sh)
 
-    ck = Checkpointer(os.path.join(spec.out, "checkpoints", f"{task}__{group.name}"),
-                      metadata={"task": task, "group": group.name, "algo": group.algo,
-                                "static": static.to_dict(), "points": files.jsonable(group.points),
-                                "seeds": spec.seeds})
+    def to_disk(tree):  # padded, sharded -> the real runs, laid out as in the checkpoint
+        return jax.tree.map(lambda x: x[:r].reshape(lead + x.shape[1:]), tree)
+
+    def from_disk(tree):
+        flat = jax.tree.map(lambda x: x.reshape((r,) + x.shape[len(lead):]), tree)
+        return jax.device_put(sharding.pad(flat, D), sh)
+
+    vrun = lambda n: jax.vmap(lambda s, h: trainer.run(s, h, n))  # noqa: E731
+    states = jax.jit(jax.vmap(trainer.init), out_shardings=sh)(hps, keys)
+    names = sorted(jax.eval_shape(lambda s, h: vrun(1)(s, h)[1], states, hps))
+
+    meta = {"task": task, "group": group.name, "algo": group.algo, "static": static.to_dict(),
+            "points": files.jsonable(group.points), "seeds": spec.seeds}
+    if r != C * S:
+        meta["runs"] = [runs.start, runs.stop]
+    ck = Checkpointer(ck_dir, metadata=meta)
     try:
         n_total = static.num_iterations
         done, chunks = 0, {k: [] for k in names}
         last = ck.latest_step()
         if last is not None:
-            target = {"state": states, "metrics": {k: np.zeros((C, S, last), np.float32) for k in names}}
+            target = {"state": to_disk(states), "metrics": {k: np.zeros(lead + (last,), np.float32) for k in names}}
             done, restored = ck.restore(target, last)
-            states = restored["state"]
+            states = from_disk(restored["state"])
             for k in names:
-                chunks[k].append(restored["metrics"][k])
+                chunks[k].append(restored["metrics"][k].reshape(r, -1))
             progress.say(f"[{tag}] resumed from checkpoint at iteration {done}/{n_total}")
 
         chunk = spec.checkpoint_every or _auto_chunk(n_total)
         compiled: dict[int, Any] = {}
         compile_s, run_s, run_iters = 0.0, 0.0, 0
-        nan_seen = (chunks["nan"][0][:, :, -1] > 0) if done else np.zeros((C, S), bool)
+        nan_seen = (chunks["nan"][0][:, -1] > 0) if done else np.zeros(r, bool)
+        where = _placement_words(runs, C * S, D, padded)
         while done < n_total:
             n = min(chunk, n_total - done)
             if n not in compiled:
                 t0 = time.perf_counter()
-                compiled[n] = run.lower(states, hps, n).compile()
+                fn = jax.jit(vrun(n), in_shardings=(sh, sh), out_shardings=sh)
+                compiled[n] = fn.lower(states, hps).compile()
                 dt = time.perf_counter() - t0
                 compile_s += dt
-                progress.say(f"[{tag}] compiled a chunk of {n} iterations for {C} config(s) x {S} seed(s) in {dt:.1f} s")
+                progress.say(f"[{tag}] compiled a chunk of {n} iterations for {C} config(s) x {S} seed(s) "
+                             f"in {dt:.1f} s{where}")
+                split = sharding.check_split(compiled[n], sh)
+                if D > 1 and (not split["outputs_split"] or split["collectives"]):
+                    progress.say(f"[{tag}] warning: the runs axis is not cleanly split over {D} devices "
+                                 f"(outputs split: {split['outputs_split']}, collectives: {split['collectives']})")
             t0 = time.perf_counter()
             states, m = compiled[n](states, hps)
-            m = jax.device_get(m)
+            m = {k: np.asarray(v, np.float32)[:r] for k, v in jax.device_get(m).items()}
             dt = time.perf_counter() - t0
             run_s, run_iters = run_s + dt, run_iters + n
             for k in names:
-                chunks[k].append(np.asarray(m[k], np.float32))
+                chunks[k].append(m[k])
             done += n
-            ck.save(done, {"state": states, "metrics": {k: np.concatenate(chunks[k], axis=2) for k in names}})
-            _report_chunk(progress, tag, static, group, spec, m, done, n_total, run_s, run_iters, C, S, nan_seen)
+            ck.save(done, {"state": to_disk(states),
+                           "metrics": {k: np.concatenate(chunks[k], axis=1).reshape(lead + (done,)) for k in names}})
+            _report_chunk(progress, tag, static, group, seeds, cfg_of, m, done, n_total, run_s, run_iters, nan_seen)
             stop["chunks"] += 1
             if stop["limit"] is not None and stop["chunks"] >= stop["limit"]:
                 raise KeyboardInterrupt(f"{STOP_ENV}={stop['limit']}")
     finally:
         ck.close()
-    metrics = {k: np.concatenate(chunks[k], axis=2) for k in names}
+    metrics = {k: np.concatenate(chunks[k], axis=1) for k in names}
 
     evaluate = make_evaluate(static, trainer.env)
-    ev = jax.jit(jax.vmap(jax.vmap(evaluate, (0, 0)), (0, None)))
+    ev = jax.jit(jax.vmap(evaluate), in_shardings=(sh, sh), out_shardings=sh)
     t0 = time.perf_counter()
-    ev_out = jax.device_get(ev(states, _seed_keys(spec.seeds, 1)))
+    ev_out = jax.device_get(ev(states, jax.device_put(sharding.pad(_seed_keys(seeds, 1), D), sh)))
     eval_s = time.perf_counter() - t0
 
     part = {f"m/{k}": v for k, v in metrics.items()}
-    part.update({f"eval/{k}": np.asarray(v, np.float32) for k, v in ev_out.items()})
-    part["timing"] = np.array([compile_s, run_s, run_iters * static.steps_per_iter * C * S, eval_s], np.float64)
-    files.atomic_savez(part_path, part)
-    sps = run_iters * static.steps_per_iter * C * S / run_s if run_s > 0 else float("nan")
+    part.update({f"eval/{k}": np.asarray(v, np.float32)[:r] for k, v in ev_out.items()})
+    part["timing"] = np.array([compile_s, run_s, run_iters * static.steps_per_iter * r, eval_s], np.float64)
+    part["devices"] = np.array([D, 1], np.int64)
+    part["runs"] = np.asarray(runs, np.int64)
+    sps = run_iters * static.steps_per_iter * r / run_s if run_s > 0 else float("nan")
     progress.say(f"[{tag}] done: {n_total} iterations, compile {compile_s:.1f} s, run {run_s:.1f} s "
-                 f"({sps:,.0f} env steps/s over {C * S} runs), evaluation {eval_s:.1f} s")
+                 f"({sps:,.0f} env steps/s over {r} runs{f' on {D} devices' if D > 1 else ''}), "
+                 f"evaluation {eval_s:.1f} s")
     return part
 
 
-def _report_chunk(progress, tag, static, group, spec, m, done, n_total, run_s, run_iters, C, S, nan_seen):
-    ret = np.asarray(m["episode_return"])  # [C, S, n]
+def _placement_words(runs: range, total: int, D: int, padded: int) -> str:
+    share = f" (runs {runs.start}..{runs.stop - 1} of {total})" if len(runs) != total else ""
+    if D == 1:
+        return share
+    pad = f", {padded - len(runs)} padding" if padded != len(runs) else ""
+    return f"{share}, sharded over {D} devices ({padded // D} run(s) per device{pad})"
+
+
+def _report_chunk(progress, tag, static, group, seeds, cfg_of, m, done, n_total, run_s, run_iters, nan_seen):
+    ret = m["episode_return"]  # [r, n]
     with warnings.catch_warnings():  # all-NaN slices (no episode finished yet) are expected
         warnings.simplefilter("ignore", RuntimeWarning)
-        latest = [np.nanmean(ret[c][:, -max(1, ret.shape[2] // 2):]) for c in range(C)]
-    nan = np.asarray(m["nan"])[:, :, -1] > 0
-    for c, s in zip(*np.nonzero(nan & ~nan_seen)):
-        first = int(np.argmax(np.asarray(m["nan"])[c, s] > 0)) + done - ret.shape[2] + 1
-        progress.say(f"[{tag}] NaN in '{group.labels[c]}' seed {spec.seeds[s]} (iteration {first}); "
+        latest = [np.nanmean(ret[cfg_of == c][:, -max(1, ret.shape[1] // 2):]) for c in np.unique(cfg_of)]
+    nan = m["nan"][:, -1] > 0
+    for i in np.nonzero(nan & ~nan_seen)[0]:
+        first = int(np.argmax(m["nan"][i] > 0)) + done - ret.shape[1] + 1
+        progress.say(f"[{tag}] NaN in '{group.labels[cfg_of[i]]}' seed {seeds[i]} (iteration {first}); "
                      f"its results are marked, the other runs go on")
     nan_seen |= nan
     steps = done * static.steps_per_iter
@@ -228,7 +345,7 @@ def _report_chunk(progress, tag, static, group, spec, m, done, n_total, run_s, r
     rtxt = (f"return {np.mean(finite):.1f}" + (f" (best point {max(finite):.1f})" if len(finite) > 1 else "")
             if finite else "return n/a")
     progress.line(f"[{tag}] {steps:,}/{n_total * static.steps_per_iter:,} steps per run "
-                  f"({100 * done / n_total:.0f}%) | {sps:,.0f} steps/s per run, {sps * C * S:,.0f} total | "
+                  f"({100 * done / n_total:.0f}%) | {sps:,.0f} steps/s per run, {sps * len(seeds):,.0f} total | "
                   f"{rtxt} | ETA {_fmt_time(eta)}")
 
 
@@ -250,6 +367,11 @@ def _raise_interrupt(signum, frame):
 
 def run_sweep(spec: SweepSpec) -> int:
     progress = Progress(spec.progress)
+    try:
+        place = make_placement(spec)  # before anything is created or computed
+    except UsageError as e:
+        print(f"error: {e}", file=sys.stderr)
+        raise SystemExit(2)
     os.makedirs(spec.out, exist_ok=True)
     t_start = time.perf_counter()
     cfg_path = os.path.join(spec.out, "config.json")
@@ -258,21 +380,31 @@ def run_sweep(spec: SweepSpec) -> int:
     main_thread = threading.current_thread() is threading.main_thread()
     old_handler = signal.signal(signal.SIGTERM, _raise_interrupt) if main_thread else None  # kill = Ctrl-C
     try:
-        return _run_sweep(spec, progress, t_start)
+        return _run_sweep(spec, progress, t_start, place)
     finally:
         if main_thread:
             signal.signal(signal.SIGTERM, old_handler)
 
 
-def _run_sweep(spec: SweepSpec, progress: Progress, t_start: float) -> int:
+def _jobs(spec: SweepSpec):
+    for task in spec.tasks:
+        for group in spec.groups:
+            yield task, group, os.path.join(spec.out, "parts", f"{task}__{group.name}.npz")
+
+
+def _run_sweep(spec: SweepSpec, progress: Progress, t_start: float, place: Placement) -> int:
     from experiments import report
 
     limit = os.environ.get(STOP_ENV)
     stop = {"chunks": 0, "limit": int(limit) if limit else None}
+    if place.multi or len(place.devices) > 1:
+        progress.say(f"process {place.process_index} of {place.process_count}: runs sharded over "
+                     f"{len(place.devices)} {place.devices[0].platform} device(s)"
+                     + (" (each host trains its block of every group's runs)" if place.multi else ""))
     try:
         for task in spec.tasks:
             rpath = os.path.join(spec.out, "parts", f"random__{task}.json")
-            if not os.path.exists(rpath):
+            if place.process_index == 0 and not os.path.exists(rpath):
                 t0 = time.perf_counter()
                 rb = random_baseline(spec, task)
                 files.atomic_write_json(rpath, rb)
@@ -283,7 +415,13 @@ def _run_sweep(spec: SweepSpec, progress: Progress, t_start: float) -> int:
                 if os.path.exists(part_path):
                     progress.say(f"[{task}/{group.name}] already finished (parts/{os.path.basename(part_path)})")
                     continue
-                run_job(spec, task, group, part_path, progress, stop)
+                _run_share(spec, task, group, part_path, place, progress, stop)
+        if place.multi:
+            if place.process_index != 0:
+                progress.say(f"{place.host_name()}: this host's runs are done; process 0 merges the parts "
+                             f"and writes the report in {spec.out}")
+                return 0
+            merge_parts(spec, place, progress)
     except KeyboardInterrupt:
         progress.say(f"interrupted; rerun the same command to resume from the last checkpoint in {spec.out}")
         return 130
@@ -292,6 +430,9 @@ def _run_sweep(spec: SweepSpec, progress: Progress, t_start: float) -> int:
         print(f"error: {e}\nmove {spec.out}/checkpoints away (or choose another out=) to start over",
               file=sys.stderr)
         raise SystemExit(2)
+    except TimeoutError as e:
+        print(f"error: {e}; rerun the same command on process 0 once the other hosts are done", file=sys.stderr)
+        return 1
     assemble(spec.out)
     paths = report.write_report(spec.out)
     progress.say(f"total wall time {time.perf_counter() - t_start:.1f} s")
@@ -302,6 +443,62 @@ def _run_sweep(spec: SweepSpec, progress: Progress, t_start: float) -> int:
                  f"plots:   {', '.join(plots)}\n"
                  f"regenerate with: python -m experiments.report {spec.out}")
     return 0
+
+
+def _run_share(spec, task, group, part_path, place: Placement, progress, stop) -> None:
+    """This process's runs of one job: the whole group (one process) -> parts/<task>__<group>.npz;
+    a block of it (several) -> parts/<task>__<group>__host<i>of<n>.npz, merged by process 0."""
+    C, S = len(group.points), len(spec.seeds)
+    ck_dir = os.path.join(spec.out, "checkpoints", f"{task}__{group.name}")
+    if not place.multi:
+        part = run_job(spec, task, group, range(C * S), ck_dir, progress, stop, place.devices)
+        files.atomic_savez(part_path, fold_part(part, C, S))
+        return
+    runs = place.share(C * S)
+    host_path = host_part_path(spec.out, task, group.name, place.process_index, place.process_count)
+    if not runs:
+        progress.say(f"[{task}/{group.name}] {C * S} run(s) for {place.process_count} hosts: none for "
+                     f"{place.host_name()}")
+    elif os.path.exists(host_path):
+        progress.say(f"[{task}/{group.name}] {place.host_name()}'s runs already finished "
+                     f"(parts/{os.path.basename(host_path)})")
+    else:
+        part = run_job(spec, task, group, runs, f"{ck_dir}__{place.host_name()}", progress, stop, place.devices)
+        files.atomic_savez(host_path, part)
+
+
+def merge_parts(spec: SweepSpec, place: Placement, progress: Progress, poll_s: float = 5.0) -> None:
+    """Process 0: wait until every host's part of every job exists, then merge each job's parts into
+    parts/<task>__<group>.npz (what `assemble` reads). MMPO_SWEEP_MERGE_TIMEOUT=seconds gives up
+    (TimeoutError) instead of waiting for ever."""
+    timeout = float(os.environ.get(MERGE_TIMEOUT_ENV) or "inf")
+    t0, told = time.perf_counter(), -math.inf
+    while True:
+        missing = []
+        for task, group, part_path in _jobs(spec):
+            if os.path.exists(part_path):
+                continue
+            n = len(group.points) * len(spec.seeds)
+            paths = [host_part_path(spec.out, task, group.name, i, place.process_count)
+                     for i in range(place.process_count) if len(sharding.split_runs(n, i, place.process_count))]
+            absent = [p for p in paths if not os.path.exists(p)]
+            if absent:
+                missing += absent
+                continue
+            merged = merge_host_parts([files.load_npz(p) for p in paths], len(group.points), len(spec.seeds))
+            files.atomic_savez(part_path, merged)
+            progress.say(f"[{task}/{group.name}] merged the parts of {len(paths)} host(s)")
+        if not missing:
+            return
+        waited = time.perf_counter() - t0
+        if waited > timeout:
+            raise TimeoutError(f"after {waited:.0f} s still missing: {', '.join(missing)}")
+        if waited - told >= 60:
+            told = waited
+            progress.say(f"waiting for {len(missing)} part(s) of other hosts: "
+                         + ", ".join(os.path.relpath(p, spec.out) for p in missing[:4])
+                         + (" ..." if len(missing) > 4 else ""))
+        time.sleep(poll_s)
 
 
 def assemble(out: str) -> None:
@@ -322,12 +519,13 @@ def assemble(out: str) -> None:
             ev_bad = ~np.isfinite(part["eval/sampled_return"]) | ~np.isfinite(part["eval/mean_action_return"])
             first = np.where(nan, np.argmax(part["m/nan"] > 0, axis=2) + 1, -1)
             compile_s, run_s, steps, eval_s = part["timing"].tolist()
+            devices, hosts = part["devices"].tolist() if "devices" in part else (1, 1)
             groups.append({"task": task, "group": g["name"], "algo": g["algo"], "labels": g["labels"],
                            "points": g["points"], "seeds": cfg["seeds"],
                            "sampled": part["eval/sampled_return"], "mean_action": part["eval/mean_action_return"],
                            "nan": nan | ev_bad, "nan_iteration": first,
                            "timing": {"compile_s": compile_s, "run_s": run_s, "env_steps": steps,
-                                      "eval_s": eval_s}})
+                                      "eval_s": eval_s, "devices": devices, "hosts": hosts}})
     files.atomic_savez(os.path.join(out, "metrics.npz"), metrics)
     files.atomic_write_json(os.path.join(out, "results.json"), {
         "preset": cfg.get("preset"), "tasks": cfg["tasks"], "seeds": cfg["seeds"], "random": random,

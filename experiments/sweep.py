@@ -40,6 +40,8 @@ GENERAL_KEYS = {
     "name": "run name under runs/ when out= is not given",
     "checkpoint_every": "iterations per jitted chunk; a checkpoint and a progress line follow each chunk (default: auto, ~20 chunks)",
     "progress": "on, off or auto (auto: in-place line on a terminal, one line per chunk otherwise)",
+    "devices": "all (default: every local device) or a count: the runs (configs x seeds) are sharded over them; 1 = no sharding",
+    "distributed": "auto (default), on or off: jax.distributed over several hosts, each training a block of the runs (docs/MULTI_GPU.md)",
 }
 INT_STATIC = ("num_envs", "steps_per_iter", "epochs", "minibatch_size", "total_steps", "cg_iters", "ls_steps",
               "value_epochs", "value_minibatch", "eval_episodes")
@@ -48,7 +50,7 @@ CHOICE_STATIC = {"mmpo_update": ("sequential", "simultaneous"), "divergence": ("
 STATIC_KEYS = INT_STATIC + BOOL_STATIC + tuple(CHOICE_STATIC) + ("hidden", "episode_length")
 ALL_KEYS = tuple(GENERAL_KEYS) + STATIC_KEYS + HPARAM_NAMES
 # keys that do not change results: allowed to differ when a run directory is resumed
-NON_IDENTITY = ("out", "name", "checkpoint_every", "progress")
+NON_IDENTITY = ("out", "name", "checkpoint_every", "progress", "devices", "distributed")
 
 DEFAULT_ALGO = "mmpo"
 DEFAULT_TASKS = ("inverted_pendulum",)
@@ -81,6 +83,8 @@ class SweepSpec:
     progress: str
     reference: dict[str, Any]
     argv: list[str]
+    devices: str | int = "all"      # placement only: results do not depend on it
+    distributed: str = "auto"
 
     def identity(self) -> dict[str, Any]:
         """What determines the results (compared with config.json when a run directory is reused)."""
@@ -280,9 +284,20 @@ def parse(argv: list[str]) -> SweepSpec:
     if progress not in ("on", "off", "auto"):
         raise UsageError(f"progress={progress!r} is not valid; valid choices: on, off, auto")
 
+    devices = words.get("devices", "all")
+    if devices != "all":
+        try:
+            devices = _parse_int("devices", devices)
+        except UsageError:
+            raise UsageError(f"devices={devices!r} is not valid; expected all or an integer >= 1") from None
+    distributed = words.get("distributed", "auto")
+    if distributed not in ("on", "off", "auto"):
+        raise UsageError(f"distributed={distributed!r} is not valid; valid choices: auto, on, off")
+
     spec = SweepSpec(preset=preset.name if preset else None, tasks=tasks, seeds=seeds, groups=groups,
                      out="", checkpoint_every=checkpoint_every, progress=progress,
-                     reference=preset.reference if preset else {}, argv=list(argv))
+                     reference=preset.reference if preset else {}, argv=list(argv),
+                     devices=devices, distributed=distributed)
     if "out" in words:
         spec.out = words["out"]
     else:
