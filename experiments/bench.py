@@ -719,8 +719,9 @@ def time_raw(env, batch, steps, repeats, seed=0):
     return measure_raw(prepare_raw(env, batch, steps, seed), repeats)
 
 
-def time_inner_raw(env, batch, steps, repeats, seed=0):
-    """brax's own `env.step` (no time limit, no auto-reset): what our wrapper's reset per step costs."""
+def prepare_inner_raw(env, batch, steps, seed=0):
+    """brax's own `env.step` (no time limit, no auto-reset), compiled: what our wrapper's reset per
+    step costs is 1 - raw_sps / inner_sps."""
     benv = env.brax_env
     step = jax.vmap(benv.step)
 
@@ -737,7 +738,12 @@ def time_inner_raw(env, batch, steps, repeats, seed=0):
     state = jax.tree.map(lambda x: jnp.broadcast_to(x, (batch, *x.shape)), one)
     t0 = time.perf_counter()
     compiled = jax.jit(run).lower(state, key).compile()
-    compile_s = time.perf_counter() - t0
+    return {"compiled": compiled, "state": state, "key": key, "batch": batch, "steps": steps,
+            "compile_s": time.perf_counter() - t0}
+
+
+def measure_inner_raw(prep, repeats):
+    compiled, state, key = prep.pop("compiled"), prep.pop("state"), prep["key"]
     _block(compiled(state, key))
     times = []
     for i in range(max(repeats, 1)):
@@ -745,8 +751,8 @@ def time_inner_raw(env, batch, steps, repeats, seed=0):
         _block(compiled(state, jax.random.fold_in(key, i + 1)))
         times.append(time.perf_counter() - t0)
     best = min(times)
-    return {"inner_sps": batch * steps / best, "inner_step_latency_ms": 1e3 * best / steps,
-            "inner_compile_s": compile_s}
+    return {"inner_sps": prep["batch"] * prep["steps"] / best,
+            "inner_step_latency_ms": 1e3 * best / prep["steps"], "inner_compile_s": prep["compile_s"]}
 
 
 def train_static(flags, task, algo=None, **over):
@@ -786,6 +792,8 @@ def prepare_train_task(flags, task):
         prep = {"env": env,
                 "raw": prepare_raw(env, row["batch"], row["sequential_env_steps"]),
                 "train": prepare_training(static, env, run_hparams(static.algo, row["runs"]), row["iterations"])}
+        if flags["inner"] == "1" and hasattr(env, "brax_env"):
+            prep["inner"] = prepare_inner_raw(env, row["batch"], row["sequential_env_steps"])
         row["prepare_s"] = time.perf_counter() - t0
         return row, prep
     except Exception as err:  # recorded; the other tasks go on
@@ -802,8 +810,8 @@ def measure_train_task(flags, row, prep):
         row.update({"raw_sps": raw["sps"], "step_latency_ms": raw["step_latency_ms"],
                     "raw_compile_s": raw["compile_s"], "raw_first_call_s": raw["first_call_s"],
                     "raw_steady_s": raw["steady_s"], "raw_finite": raw["finite"]})
-        if flags["inner"] == "1" and hasattr(prep["env"], "brax_env"):
-            row.update(time_inner_raw(prep["env"], row["batch"], row["sequential_env_steps"], repeats))
+        if "inner" in prep:
+            row.update(measure_inner_raw(prep["inner"], repeats))
             row["auto_reset_cost"] = 1.0 - raw["sps"] / row["inner_sps"]
         tr = measure_training(prep["train"], repeats)
         n = row["iterations"]
@@ -883,40 +891,41 @@ def run_train(flags, doc, budget):
             _free_memory()
             _print_train(task, row)
         return
-    from concurrent.futures import TimeoutError as FutureTimeout
+    from concurrent.futures import FIRST_COMPLETED, wait
 
     pipe = start_train_compiles(flags)
-    futures = pipe["futures"]
+    remaining = dict(pipe["futures"])
     limit = float(flags["max_seconds"])
-    for task in tasks:
-        fut = futures[task]
-        wait = None if not limit else max(limit - budget.elapsed(), 0.0)
-        budget.current = ("wait", f"train {task} (waiting for its compile)", time.time())
-        try:
-            row, prep = fut.result(timeout=wait)
-        except FutureTimeout:
-            budget.current = None
-            fut.cancel()
-            doc.set("train", task, {"error": f"not measured: still compiling at max_seconds ({budget.elapsed():.0f} s)"})
-            print(f"max_seconds: train {task} not measured (compile unfinished)", flush=True)
-            continue
+    while remaining:  # time tasks as their compiles finish (in task order among the finished ones)
+        timeout = None if not limit else max(limit - budget.elapsed(), 0.0)
+        budget.current = ("wait", "train (waiting for compiles)", time.time())
+        ready, _ = wait(list(remaining.values()), timeout=timeout, return_when=FIRST_COMPLETED)
         budget.current = None
-        if prep is not None and not budget.allows("train_measure"):
-            doc.set("train", task, {**row, "error": f"compiled but not timed: max_seconds ({budget.elapsed():.0f} s)"})
-            continue
-        budget.begin("train_measure", f"train {task}")
-        t0 = time.perf_counter()
-        row["background_compiles"] = background_compiles()
-        if prep is not None:
-            row = measure_train_task(flags, row, prep)
-        row["background_compiles_after"] = background_compiles()
-        row["compile_workers"] = workers
-        row["wall_s"] = row.get("prepare_s", 0.0) + time.perf_counter() - t0
-        budget.end()
-        del prep
-        doc.set("train", task, row)
-        _free_memory(clear=False)
-        _print_train(task, row)
+        if not ready:
+            for task, fut in remaining.items():
+                fut.cancel()
+                doc.set("train", task, {"error": f"not measured: still compiling at max_seconds ({budget.elapsed():.0f} s)"})
+                print(f"max_seconds: train {task} not measured (compile unfinished)", flush=True)
+            break
+        for task in [t for t in tasks if t in remaining and remaining[t].done()]:
+            row, prep = remaining.pop(task).result()
+            if prep is not None and not budget.allows("train_measure"):
+                doc.set("train", task, {**row, "error": f"compiled but not timed: max_seconds ({budget.elapsed():.0f} s)"})
+                print(f"max_seconds: train {task} compiled, not timed", flush=True)
+                continue
+            budget.begin("train_measure", f"train {task}")
+            t0 = time.perf_counter()
+            row["background_compiles"] = background_compiles()
+            if prep is not None:
+                row = measure_train_task(flags, row, prep)
+            row["background_compiles_after"] = background_compiles()
+            row["compile_workers"] = workers
+            row["wall_s"] = row.get("prepare_s", 0.0) + time.perf_counter() - t0
+            budget.end()
+            del prep
+            doc.set("train", task, row)
+            _free_memory(clear=False)
+            _print_train(task, row)
     pipe["pool"].shutdown(wait=False, cancel_futures=True)
     _PIPELINE.clear()
 
@@ -1011,6 +1020,7 @@ def bench_brax_ppo(flags, task):
         per_epoch = cfg["num_timesteps"] / max(cfg["num_evals"] - 1, 1)
         if len(trained) > 1:
             row["compile_s"] = per_epoch / trained[0]["training/sps"] - per_epoch / row["sps"]
+            row["compile_s_method"] = "first training epoch's time - last epoch's (same work)"
         else:
             row["note"] = "one training epoch: its sps includes compile (use brax_evals >= 3)"
         row["time_to_first_training_metrics_s"] = trained[0]["t_s"]
@@ -1215,8 +1225,12 @@ def main(argv=None):
     doc.note(f"finished at {budget.elapsed():.0f} s")
     if _PIPELINE:  # train was not among the modes run to the end: drop unstarted compiles
         _PIPELINE["pool"].shutdown(wait=False, cancel_futures=True)
+    stragglers = [t for t in threading.enumerate() if t.name.startswith("bench-compile") and t.is_alive()]
     print(f"\nwrote {doc.json_path}, {doc.md_path} and {doc.latest_path} ({budget.elapsed():.0f} s)\n")
     print(throughput_markdown(doc.doc), flush=True)
+    if stragglers and argv is None:  # compiles nobody will time: do not wait for them at exit
+        sys.stderr.flush()
+        os._exit(0)
 
 
 if __name__ == "__main__":
