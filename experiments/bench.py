@@ -968,8 +968,8 @@ def brax_ppo_config(flags):
     steps = int(float(flags["brax_steps"])) or per_training_step * epochs_after_init
     return dict(num_timesteps=steps, num_evals=evals, run_evals=flags["brax_run_evals"] == "1", reward_scaling=1.0,
                 episode_length=1000, normalize_observations=True, action_repeat=1, unroll_length=unroll,
-                num_minibatches=mb, num_updates_per_batch=epochs, discounting=0.97, learning_rate=3e-4,
-                entropy_cost=1e-2, num_envs=n_envs, batch_size=bs, seed=1)
+                num_minibatches=mb, num_updates_per_batch=epochs, discounting=0.95, learning_rate=3e-4,
+                entropy_cost=1e-3, num_envs=n_envs, batch_size=bs, seed=3)
 
 
 def ours_ppo_static(flags, task):
