@@ -71,6 +71,7 @@ def test_other_algorithms_run_on_mjx_pendulum_with_one_env(algo):
 
 def test_mmpo_learns_inverted_pendulum_and_keeps_kl_bound():
     static, hp, (state, m) = _pendulum_run("mmpo", eps=0.015)
+    assert float(m["nan"][-1]) == 0.0
     ret = np.asarray(m["episode_return"])
     assert np.nanmean(ret[-3:]) > 3 * np.nanmean(ret[:2]), ret
     kl = np.asarray(m["kl"])
@@ -80,6 +81,7 @@ def test_mmpo_learns_inverted_pendulum_and_keeps_kl_bound():
 
 def test_trpo_accepted_steps_satisfy_the_divergence_bound():
     static, hp, (state, m) = _pendulum_run("trpo", delta=0.01)
+    assert float(m["nan"][-1]) == 0.0
     accepted = np.asarray(m["step_accepted"]) > 0
     assert accepted.mean() > 0.5
     kl = np.asarray(m["kl"])[accepted]
