@@ -6,7 +6,8 @@ once over it. Here that axis is laid out on a 1-D `Mesh` of devices (axis name "
 `NamedSharding(mesh, P("runs"))`: every leaf of the train state, the hyperparameters, the keys and
 the metrics has the runs axis first, so jit partitions the vmapped program into one slice of runs
 per device; the runs never interact, so the partitioned program needs no collectives
-(`check_split` verifies it from the compiled executable).
+(`check_split` verifies it from the compiled executable). The train state is initialised on one
+device and then spread (see experiments/runner.py: a sharded init deadlocks on multi-device CPU).
 
 When R does not divide by the device count the axis is padded to a multiple of it by repeating
 real runs (`pad_index`: run j of the padded axis is real run j % R), so padding rows compute a
@@ -119,7 +120,7 @@ def collectives(hlo_text: str) -> list[str]:
 
 def check_split(compiled: Any, sharding: NamedSharding) -> dict[str, Any]:
     """What a compiled executable does with the runs axis: whether every output is split like
-    `sharding`, the collectives in its partitioned HLO, and the runs per device of its first input."""
+    `sharding`, and the collectives in its partitioned HLO (none for independent runs)."""
     outs = jax.tree.leaves(compiled.output_shardings)
     out_shapes = jax.tree.leaves(compiled.out_info)
     split = all(s.is_equivalent_to(sharding, len(a.shape)) for s, a in zip(outs, out_shapes))

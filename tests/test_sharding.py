@@ -243,14 +243,10 @@ def _child(out: str) -> None:
     sweep_("ref", ["devices=1"])
     sweep_("shard", [])
     sweep_("resume", [], {runner.STOP_ENV: "1"}, expect=130)
-    ck = os.path.join(out, "resume", "checkpoints", "point_mass__mmpo")
-    from mmpo_jax.checkpoint import Checkpointer
-    meta = json.load(open(os.path.join(ck, "2", "meta", "metadata"))) if os.path.exists(
-        os.path.join(ck, "2", "meta", "metadata")) else None
-    shape = None
-    if meta:
-        shape = [int(x) for x in meta["structure"]["['state'].iteration"].split("[")[1].rstrip("]").split(",")]
-    del Checkpointer
+    # the interrupted run's checkpoint (orbax JSON metadata): the train state's leaf shapes as stored
+    meta = json.load(open(os.path.join(out, "resume", "checkpoints", "point_mass__mmpo", "2", "meta", "metadata")))
+    spec = meta["structure"]["['state'].iteration"]  # e.g. "int32[2, 3]"
+    shape = [int(x) for x in spec[spec.index("[") + 1:-1].split(",")]
     sweep_("resume", [])
     sweep_("host1", [], {runner.PROCESS_ENV: "1/2"}, out_name="hosts")
     shutil.copytree(os.path.join(out, "hosts"), os.path.join(out, "hosts_after_host1"))
