@@ -36,8 +36,13 @@ Flags
   (every task gets the first batch size before any task gets the second), so put the sizes that
   matter most first; order=task_outer loops tasks outermost.
 - steps (default 100), repeats (default 3), seed (0).
-- ls_iterations, solver_iterations: comma lists; `default` = brax's unchanged setting (e.g.
-  `ls_iterations=default,8`). Every combination is measured.
+- ls_iterations (default 8, the library's envs.DEFAULT_LS_ITERATIONS), solver_iterations (default:
+  brax's): comma lists; `brax` (or `default`) = brax's unchanged setting (e.g. `ls_iterations=brax,8`).
+  Every combination is measured.
+- command_buffers (1): XLA_FLAGS gets mmpo_jax.xla_flags.LOOP_COMMAND_BUFFERS (GPU while loops as
+  CUDA-graph conditionals) before JAX starts, as experiments.sweep does; 0 leaves XLA_FLAGS alone.
+- compile_workers_raw (0): raw mode compiles every (task, setting, batch) in K threads up front, and
+  times them one by one in plan order on the main thread (compile_s is then the threaded compile).
 - out: output directory (default benchmarks/); files `<card>-<date>[-tag].json` and `.md`, where
   card is `jax.devices()[0].device_kind` sanitised ("cpu" on CPU). tag: optional file suffix.
 - max_seconds: skip remaining measurements once this wall time is exceeded (0 = no limit).
@@ -83,7 +88,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from mmpo_jax import envs
+from mmpo_jax import envs, xla_flags
 
 DEFAULTS = {
     "tasks": "halfcheetah,hopper",
@@ -91,7 +96,9 @@ DEFAULTS = {
     "steps": "100",
     "repeats": "3",
     "seed": "0",
-    "ls_iterations": "default",
+    "ls_iterations": "8",
+    "command_buffers": "1",
+    "compile_workers_raw": "0",
     "solver_iterations": "default",
     "out": "benchmarks",
     "tag": "",
@@ -145,7 +152,8 @@ def parse_flags(argv):
 
 
 def _ints_or_default(text):
-    return [None if v == "default" else int(v) for v in text.split(",") if v]
+    """'8,brax' -> [8, None]: None (also spelt `default`) keeps brax's own solver setting."""
+    return [None if v in ("default", "brax") else int(v) for v in text.split(",") if v]
 
 
 def task_list(text):
@@ -169,6 +177,7 @@ def environment_info():
         "device_count": jax.device_count(),
         "host": platform.node(),
         "argv": sys.argv[1:],
+        "xla_flags": os.environ.get("XLA_FLAGS", ""),
     }
 
 
@@ -220,10 +229,21 @@ def _block(x):
     return jax.block_until_ready(x)
 
 
-def bench_raw_one(env, batch, steps, repeats, seed):
-    """Time compile+first run and steady-state runs of one (env, batch)."""
-    key = _key(seed)
+def compile_raw(env, batch, steps, seed):
+    """Trace, lower and compile the raw runner of (env, batch) without touching the device:
+    (compiled runner, seconds). Thread-safe, so several can compile at once."""
+    t0 = time.perf_counter()
     run = make_raw_runner(env, batch, steps)
+    state = jax.eval_shape(lambda k: initial_batch(env, batch, k), _key(seed))
+    compiled = run.lower(state, jax.ShapeDtypeStruct((2,), jnp.uint32)).compile()
+    return compiled, time.perf_counter() - t0
+
+
+def bench_raw_one(env, batch, steps, repeats, seed, compiled=None):
+    """Time compile+first run and steady-state runs of one (env, batch). With `compiled` (from
+    compile_raw, timed there), the first call holds no compile."""
+    key = _key(seed)
+    run = compiled if compiled is not None else make_raw_runner(env, batch, steps)
     t0 = time.perf_counter()
     state = _block(initial_batch(env, batch, key))
     reset_s = time.perf_counter() - t0
@@ -281,9 +301,9 @@ class Recorder:
 
 
 def _setting(row):
-    ls = row["ls_iterations"] if row["ls_iterations"] is not None else "default"
-    it = row["solver_iterations"] if row["solver_iterations"] is not None else "default"
-    return f"it={it} ls={ls}" if it != "default" else f"ls={ls}"
+    ls = row["ls_iterations"] if row["ls_iterations"] is not None else "brax"
+    it = row["solver_iterations"] if row["solver_iterations"] is not None else "brax"
+    return f"it={it} ls={ls}" if it != "brax" else f"ls={ls}"
 
 
 def raw_table(rows):
@@ -315,6 +335,22 @@ def run_raw(flags, rec):
         plan = [(t, s, b) for b in batches for t in tasks for s in settings]
     start, limit = time.time(), float(flags["max_seconds"])
     cache = {}
+    for task, (it, ls), _ in plan:  # env construction (MuJoCo model compile) stays on this thread
+        if (task, it, ls) not in cache:
+            try:
+                cache[(task, it, ls)] = make_env(task, ls, it)
+            except Exception as err:
+                cache[(task, it, ls)] = err
+    compiles = {}
+    workers = int(flags["compile_workers_raw"])
+    if workers > 0:  # compile everything in threads; the main thread times what is ready, in order
+        from concurrent.futures import ThreadPoolExecutor
+
+        pool = ThreadPoolExecutor(workers, thread_name_prefix="bench-raw-compile")
+        for task, (it, ls), batch in plan:
+            env = cache[(task, it, ls)]
+            if not isinstance(env, Exception):
+                compiles[(task, it, ls, batch)] = pool.submit(compile_raw, env, batch, steps, seed)
     for task, (it, ls), batch in plan:
         if limit and time.time() - start > limit:
             print(f"max_seconds reached; skipping {task} batch {batch}", flush=True)
@@ -322,10 +358,16 @@ def run_raw(flags, rec):
         row = {"task": task, "batch": batch, "steps": steps, "repeats": repeats,
                "ls_iterations": ls, "solver_iterations": it}
         try:
-            if (task, it, ls) not in cache:
-                cache[(task, it, ls)] = make_env(task, ls, it)
             env = cache[(task, it, ls)]
-            row.update(bench_raw_one(env, batch, steps, repeats, seed))
+            if isinstance(env, Exception):
+                raise env
+            compiled = None
+            if (task, it, ls, batch) in compiles:
+                compiled, row["compile_s"] = compiles[(task, it, ls, batch)].result()
+                row["compile_note"] = f"compiled in one of {workers} threads, beside the others"
+            row.update(bench_raw_one(env, batch, steps, repeats, seed, compiled))
+            if compiled is not None:
+                row["compile_s_est"] = row["compile_s"]
             if hasattr(env, "sys"):
                 row["opt"] = {"iterations": int(env.sys.opt.iterations),
                               "ls_iterations": int(env.sys.opt.ls_iterations)}
@@ -338,10 +380,13 @@ def run_raw(flags, rec):
             print(f"{task:26s} {_setting(row):10s} batch {batch:6d}  {row['steps_per_s']:12,.0f} steps/s"
                   f"  {row['step_latency_ms']:8.2f} ms/step  compile {row['compile_s_est']:6.1f} s",
                   flush=True)
+    if workers > 0:
+        pool.shutdown(wait=False, cancel_futures=True)
 
 
 def _rollout_q(env, batch, steps, seed):
-    """jit rollout of fixed random actions -> (q trajectory [T, B, nq], runner)."""
+    """jit rollout of fixed random actions -> (runner: (keys, actions) -> (q [T, B, nq],
+    rewards [T, B]), keys, actions)."""
     rng = np.random.default_rng(seed)
     actions = jnp.asarray(rng.uniform(-1, 1, (steps, batch, env.action_size)), jnp.float32)
     keys = jax.random.split(_key(seed), batch)
@@ -351,8 +396,8 @@ def _rollout_q(env, batch, steps, seed):
         state = jax.vmap(env.reset)(keys)
 
         def body(s, a):
-            s, _ = jax.vmap(env.step)(s, a)
-            return s, s.inner.pipeline_state.q
+            s, res = jax.vmap(env.step)(s, a)
+            return s, (s.inner.pipeline_state.q, res.reward)
 
         return jax.lax.scan(body, state, actions)[1]
 
@@ -374,7 +419,7 @@ def run_solver(flags, rec):
             # episode limit 1000 > steps: no auto-reset inside the comparison window
             run, keys, actions = _rollout_q(env, batch, steps, seed)
             t0 = time.perf_counter()
-            q = np.asarray(_block(run(keys, actions)))
+            q, rew = (np.asarray(x) for x in _block(run(keys, actions)))
             first = time.perf_counter() - t0
             times = []
             for _ in range(repeats):
@@ -386,11 +431,15 @@ def run_solver(flags, rec):
                    "step_latency_ms": 1e3 * min(times) / steps,
                    "opt": {"iterations": int(env.sys.opt.iterations),
                            "ls_iterations": int(env.sys.opt.ls_iterations)}}
+            ret = rew.sum(0)  # [B] return of each env over the window
             if base is None:
-                base = q
+                base, base_ret = q, ret
                 row["max_abs_dq"] = 0.0
+                row["max_abs_dreturn"] = 0.0
             else:
                 dq = np.abs(q - base)
+                row["max_abs_dreturn"] = float(np.abs(ret - base_ret).max())
+                row["max_rel_dreturn"] = float((np.abs(ret - base_ret) / np.maximum(np.abs(base_ret), 1e-6)).max())
                 row["max_abs_dq"] = float(dq.max())
                 row["bit_identical"] = bool(np.array_equal(q, base))
                 row["first_step_diverging"] = int(np.argmax(dq.reshape(steps, -1).max(1) > 1e-6)) \
@@ -401,12 +450,14 @@ def run_solver(flags, rec):
 
 
 def solver_table(rows):
-    lines = ["| task | solver (opt) | ms/step | max abs dq vs default | bit-identical |",
-             "|---|---|---:|---:|---|"]
+    lines = ["| task | solver (opt) | ms/step | max abs dq vs brax's | max abs d(return) | bit-identical |",
+             "|---|---|---:|---:|---:|---|"]
     for r in rows:
         o = r["opt"]
+        dret = r.get("max_abs_dreturn")
         lines.append(f"| {r['task']} | it={o['iterations']} ls={o['ls_iterations']} | "
-                     f"{r['step_latency_ms']:.3f} | {r['max_abs_dq']:.3g} | {r.get('bit_identical', '(baseline)')} |")
+                     f"{r['step_latency_ms']:.3f} | {r['max_abs_dq']:.3g} | "
+                     f"{'' if dret is None else f'{dret:.3g}'} | {r.get('bit_identical', '(baseline)')} |")
     return "\n".join(lines)
 
 
@@ -973,12 +1024,18 @@ def brax_ppo_config(flags):
 
 
 def ours_ppo_static(flags, task):
-    """This library's ppo at brax's sizes: N envs, T = N x unroll, K = T / minibatches, epochs."""
+    """This library's ppo on the data and SGD work of one brax PPO training step: brax collects
+    batch_size * num_minibatches / num_envs unrolls of `unroll` steps per env (2048 envs: 8 x 20 = 160
+    steps), then runs `epochs` passes of `minibatches` SGD steps of batch_size x unroll transitions.
+    Ours: T = batch_size * minibatches * unroll, K = batch_size * unroll (T / minibatches), same epochs."""
     n_envs, unroll = int(flags["ppo_envs"]), int(flags["ppo_unroll"])
-    t = n_envs * unroll
+    mb, bs = int(flags["ppo_minibatches"]), int(flags["ppo_batch"])
+    if (bs * mb) % n_envs:
+        raise ValueError(f"ppo_batch * ppo_minibatches = {bs * mb} must divide into ppo_envs = {n_envs}")
+    t = bs * mb * unroll
     iters = int(flags["ppo_iterations"])
     return train_static(flags, task, algo="ppo", num_envs=n_envs, steps_per_iter=t,
-                        minibatch_size=t // int(flags["ppo_minibatches"]), epochs=int(flags["ppo_epochs"]),
+                        minibatch_size=t // mb, epochs=int(flags["ppo_epochs"]),
                         normalize_obs=True, scale_reward=False, total_steps=max(t * iters * 10, t))
 
 
@@ -1191,6 +1248,8 @@ def run_table3_4(flags, doc, budget):
 
 def main(argv=None):
     mode, flags = parse_flags(sys.argv[1:] if argv is None else argv)
+    if flags["command_buffers"] == "1":  # before the backend starts; subprocesses inherit it
+        xla_flags.enable_loop_command_buffers()
     print(f"jax {jax.__version__} on {jax.devices()[0].device_kind} ({jax.devices()[0].platform})",
           flush=True)
     modes = [m for m in mode.split(",") if m]

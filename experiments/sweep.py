@@ -25,7 +25,7 @@ import os
 import sys
 from typing import Any
 
-from mmpo_jax import config
+from mmpo_jax import config, xla_flags
 from mmpo_jax.config import ALGO_HPARAMS, ALGOS, HPARAM_NAMES, ConfigError
 
 from experiments import presets as presets_lib
@@ -381,6 +381,7 @@ def main(argv: list[str] | None = None) -> int:
     if any(a in ("help", "-h", "--help") for a in argv):
         print(USAGE)
         return 0
+    xla_flags.enable_loop_command_buffers()  # before JAX starts its backend (GPU loops on device)
     from experiments import runner  # heavy imports (jax programs) only once the words are valid
     try:
         spec = parse(argv)

@@ -3,7 +3,7 @@
 Every task is wrapped in one `Env` type with the same pure interface, for ONE environment
 (vmap outside; rollouts are time-major [T, N] by `jax.lax.scan` of `jax.vmap(env.step)`):
 
-    env = make("hopper")                     # or make("hopper", episode_length=20, ls_iterations=8)
+    env = make("hopper")                     # or make("hopper", episode_length=20, ls_iterations=None)
     state = env.reset(key)                   # EnvState(inner, obs [obs_size], steps, key)
     state, res = env.step(state, action)     # action in [-1, 1]^action_size (clipped by the caller)
     res.reward, res.terminated, res.truncated, res.final_obs
@@ -24,8 +24,9 @@ Conventions (SPEC sections 7 and 8):
   it on `brax.envs.base.PipelineEnv` with `backend="mjx"` from brax's shipped `swimmer.xml`, with
   brax's reward (forward x-velocity - 1e-4 |a|^2) and observation (qpos[2:], qvel: 8 numbers).
 - Solver options: `make(name, solver_iterations=k, ls_iterations=m)` replace the MJX model's
-  `opt.iterations` / `opt.ls_iterations`; the default (None) leaves brax's settings unchanged
-  (brax's MJX models keep MuJoCo's `ls_iterations=50`, the XML's `solver_maxls` never reaches MJX).
+  `opt.iterations` / `opt.ls_iterations`; None leaves brax's setting unchanged (brax's MJX models
+  keep MuJoCo's `ls_iterations=50`, the XML's `solver_maxls` never reaches MJX). The default is
+  `ls_iterations=DEFAULT_LS_ITERATIONS` (8): same trajectories, a fraction of the step latency.
 - `point_mass` (TOY_NAMES) is a tiny pure-JAX task with the same interface, for fast CPU tests.
 """
 
@@ -288,18 +289,26 @@ class PointMass(Env):
 # --------------------------------------------------------------------------- registry
 
 
+DEFAULT_LS_ITERATIONS = 8
+"""MJX line-search iterations used by `make` unless told otherwise. brax's MJX models keep MuJoCo's
+50; with 8, fixed-action trajectories of the seven tasks were bit-identical on CPU (walker2d within
+4.2e-7, `benchmarks/cpu-2026-12-13-solver.md`; `tests/test_envs.py` checks hopper and walker2d) and
+an H200 stepped hopper at batch 4096 3.3x faster (`benchmarks/`)."""
+
+
 def make(
     name: str,
     episode_length: int | None = None,
     solver_iterations: int | None = None,
-    ls_iterations: int | None = None,
+    ls_iterations: int | None = DEFAULT_LS_ITERATIONS,
     **options,
 ) -> Env:
     """Build a task by name (NAMES or TOY_NAMES).
 
     episode_length: time limit (default: 50 for reacher and point_mass, 1000 otherwise).
-    solver_iterations / ls_iterations: MJX `opt.iterations` / `opt.ls_iterations`
-      (None = brax's unchanged settings); an error for the toy.
+    solver_iterations / ls_iterations: MJX `opt.iterations` / `opt.ls_iterations`; None keeps
+      brax's value (brax: ls_iterations=50), the default ls_iterations is DEFAULT_LS_ITERATIONS (8).
+      Setting either for the toy is an error.
     options: passed to the brax environment's constructor (e.g. reset_noise_scale) or to
       `PointMass` (speed, action_cost, terminate_distance).
     """
@@ -309,7 +318,7 @@ def make(
     if length < 1:
         raise ValueError(f"episode_length must be >= 1, got {length}")
     if name == "point_mass":
-        if solver_iterations is not None or ls_iterations is not None:
+        if solver_iterations is not None or ls_iterations not in (None, DEFAULT_LS_ITERATIONS):
             raise ValueError("point_mass has no physics solver options")
         return PointMass(episode_length=length, **options)
     if name == "swimmer":

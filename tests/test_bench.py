@@ -14,7 +14,7 @@ from experiments import bench
 
 TINY_TRAIN = ["runs=2", "num_envs=4", "steps_per_iter=32", "minibatch_size=16", "epochs=1", "iterations=2",
               "repeats=1", "total_steps=1024"]
-TINY_PPO = ["ppo_task=point_mass", "ppo_envs=4", "ppo_unroll=8", "ppo_minibatches=2", "ppo_epochs=1",
+TINY_PPO = ["ppo_task=point_mass", "ppo_envs=4", "ppo_unroll=8", "ppo_minibatches=2", "ppo_batch=2", "ppo_epochs=1",
             "ppo_iterations=2", "repeats=1"]
 TRAIN_KEYS = ("raw_sps", "train_sps", "ratio", "batch", "compile_s", "step_latency_ms", "raw_compile_s",
               "train_first_call_s", "train_steady_s")
@@ -102,8 +102,8 @@ def test_ppo_configs_match_brax_halfcheetah():
     assert cfg["num_timesteps"] == 2 * 512 * 20 * 32  # one training step in each of the 2 epochs
     static = bench.ours_ppo_static(flags, "halfcheetah")
     assert (static.algo, static.num_envs, static.steps_per_iter, static.minibatch_size, static.epochs) == \
-        ("ppo", 2048, 2048 * 20, 2048 * 20 // 32, 8)
-    assert static.normalize_obs and not static.scale_reward and static.rollout_length == 20
+        ("ppo", 2048, 512 * 32 * 20, 512 * 20, 8)  # one brax training step: 160 steps per env
+    assert static.normalize_obs and not static.scale_reward and static.rollout_length == 160
 
 
 def test_sweep_command_and_flags():

@@ -210,13 +210,31 @@ def test_solver_options_passthrough():
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         default = envs.make("hopper")
-        fast = envs.make("hopper", ls_iterations=8)
+        brax_own = envs.make("hopper", ls_iterations=None)
         both = envs.make("hopper", solver_iterations=2, ls_iterations=4)
-    assert (default.sys.opt.iterations, default.sys.opt.ls_iterations) == (4, 50)
-    assert (fast.sys.opt.iterations, fast.sys.opt.ls_iterations) == (4, 8)
+    assert envs.DEFAULT_LS_ITERATIONS == 8
+    assert (default.sys.opt.iterations, default.sys.opt.ls_iterations) == (4, 8)
+    assert (brax_own.sys.opt.iterations, brax_own.sys.opt.ls_iterations) == (4, 50)
     assert (both.sys.opt.iterations, both.sys.opt.ls_iterations) == (2, 4)
+    envs.make("point_mass")  # the default solver option does not apply to the toy
     with pytest.raises(ValueError):
-        envs.make("point_mass", ls_iterations=8)
+        envs.make("point_mass", ls_iterations=4)
+
+
+@pytest.mark.slow
+def test_default_line_search_keeps_the_task():
+    """ls_iterations=8 (our default) vs brax's 50: the same 200 random actions from the same keys
+    give the same hopper trajectory (contacts, falls, auto-resets) and the same rewards."""
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        brax_own = envs.make("hopper", episode_length=TEST_LIMIT.get("hopper", 20), ls_iterations=None)
+    ours, actions = rollout("hopper", "random")
+    keys = jax.random.split(jax.random.PRNGKey(0), N_ENVS)
+    ref = Rollout(*[np.asarray(x) for x in jax.jit(functools.partial(_rollout, brax_own))(keys, actions)])
+    np.testing.assert_allclose(ours.q, ref.q, atol=1e-4)
+    np.testing.assert_allclose(ours.reward, ref.reward, atol=1e-3)
+    np.testing.assert_array_equal(ours.terminated, ref.terminated)
+    assert ours.terminated.any()  # the comparison covers falls and resets
 
 
 def test_point_mass_exact_dynamics():

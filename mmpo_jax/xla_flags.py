@@ -1,0 +1,35 @@
+"""XLA flags the experiments set before JAX starts its backend.
+
+MJX's constraint solver runs `while` loops (solver and line-search iterations) inside every env
+step, and the rollout is a `lax.scan` (another `while`). On a GPU each loop iteration otherwise
+returns to the host to test its condition and launch the body. With `WHILE` and `CONDITIONAL` in
+XLA's command buffers (CUDA graphs with conditional nodes) the loops run on the device. On an H200
+(`benchmarks/`), hopper at batch 4096 stepped 21.2 ms with these flags and brax's solver setting,
+~44 ms without (DESIGN.md's 84k steps/s); the flags change no arithmetic.
+
+Set `MMPO_JAX_COMMAND_BUFFERS=0` to leave XLA_FLAGS alone.
+"""
+
+from __future__ import annotations
+
+import os
+
+LOOP_COMMAND_BUFFERS = "--xla_gpu_enable_command_buffer=+WHILE,+CONDITIONAL"
+OPT_OUT = "MMPO_JAX_COMMAND_BUFFERS"
+
+
+def with_loop_command_buffers(xla_flags: str) -> str:
+    """XLA_FLAGS text with LOOP_COMMAND_BUFFERS appended, unless it already sets command buffers."""
+    if "xla_gpu_enable_command_buffer" in xla_flags:
+        return xla_flags
+    return f"{xla_flags} {LOOP_COMMAND_BUFFERS}".strip()
+
+
+def enable_loop_command_buffers(environ=os.environ) -> bool:
+    """Append LOOP_COMMAND_BUFFERS to environ["XLA_FLAGS"] (before the first JAX computation: XLA
+    reads the flags when its backend starts). Returns whether the flag is now in effect. No effect on
+    CPU; skipped when environ[OPT_OUT] == "0". Child processes inherit it through the environment."""
+    if environ.get(OPT_OUT, "1") == "0":
+        return False
+    environ["XLA_FLAGS"] = with_loop_command_buffers(environ.get("XLA_FLAGS", ""))
+    return LOOP_COMMAND_BUFFERS in environ["XLA_FLAGS"]
