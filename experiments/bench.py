@@ -41,8 +41,11 @@ Flags
   Every combination is measured.
 - command_buffers (1): XLA_FLAGS gets mmpo_jax.xla_flags.LOOP_COMMAND_BUFFERS (GPU while loops as
   CUDA-graph conditionals) before JAX starts, as experiments.sweep does; 0 leaves XLA_FLAGS alone.
-- compile_workers_raw (0): raw mode compiles every (task, setting, batch) in K threads up front, and
-  times them one by one in plan order on the main thread (compile_s is then the threaded compile).
+- procs (1; raw and train modes): K > 1 splits the tasks over K child processes that compile at the
+  same time (XLA compiles on the host; threads do not help, Python tracing holds the GIL) and then,
+  once all have compiled, take turns on the device (a file lock): every timing runs alone. Their
+  results merge into this run's files; compile_s is then a compile beside K-1 others (an upper
+  bound of the compile alone). Each child gets XLA_PYTHON_CLIENT_MEM_FRACTION = 0.9 / K.
 - out: output directory (default benchmarks/); files `<card>-<date>[-tag].json` and `.md`, where
   card is `jax.devices()[0].device_kind` sanitised ("cpu" on CPU). tag: optional file suffix.
 - max_seconds: skip remaining measurements once this wall time is exceeded (0 = no limit).
@@ -63,6 +66,10 @@ Flags of train / brax_ppo / table3_4
   training metrics, no evaluation runs), brax_steps (0 = one brax training step per epoch),
   ppo_iterations (4, per timed chunk of ours).
 - concurrency (1), sweep_args (extra sweep words, `;`-separated), seeds (6).
+- runs_dir: where the sweeps' run directories go (default: a temporary folder); a later call with the
+  same runs_dir resumes them from their checkpoints. mps (0): 1 starts an MPS daemon for the sweeps
+  (kernels of the concurrent processes share the GPU instead of time-slicing), falling back to plain
+  processes (noted in the results) when it cannot start.
 - max_seconds: no measurement starts after this wall time, nor one whose expected length
   (the longest of its kind so far) would pass it; hard_seconds: a watchdog records what was
   running and ends the process (exit 3) at this wall time (0 = off).
@@ -98,7 +105,12 @@ DEFAULTS = {
     "seed": "0",
     "ls_iterations": "8",
     "command_buffers": "1",
-    "compile_workers_raw": "0",
+    "procs": "1",
+    "mps": "0",
+    "runs_dir": "",
+    "_sync": "",
+    "_procs": "0",
+    "_index": "0",
     "solver_iterations": "default",
     "out": "benchmarks",
     "tag": "",
@@ -244,6 +256,7 @@ def bench_raw_one(env, batch, steps, repeats, seed, compiled=None):
     compile_raw, timed there), the first call holds no compile."""
     key = _key(seed)
     run = compiled if compiled is not None else make_raw_runner(env, batch, steps)
+    window = [time.time()]
     t0 = time.perf_counter()
     state = _block(initial_batch(env, batch, key))
     reset_s = time.perf_counter() - t0
@@ -256,7 +269,9 @@ def bench_raw_one(env, batch, steps, repeats, seed, compiled=None):
         state, total = _block(run(state, jax.random.fold_in(key, i + 1)))
         times.append(time.perf_counter() - t0)
     best = min(times) if times else first_s
+    window.append(time.time())
     return {
+        "device_window": window,  # wall-clock [start, end] of this measurement's device use
         "reset_s": reset_s,
         "first_call_s": first_s,
         "compile_s_est": max(first_s - best, 0.0),
@@ -334,54 +349,57 @@ def run_raw(flags, rec):
     else:
         plan = [(t, s, b) for b in batches for t in tasks for s in settings]
     start, limit = time.time(), float(flags["max_seconds"])
-    cache = {}
-    for task, (it, ls), _ in plan:  # env construction (MuJoCo model compile) stays on this thread
+    cache, compiled = {}, {}
+
+    def env_of(task, it, ls):
         if (task, it, ls) not in cache:
             try:
                 cache[(task, it, ls)] = make_env(task, ls, it)
-            except Exception as err:
+            except Exception as err:  # recorded in each of its rows
                 cache[(task, it, ls)] = err
-    compiles = {}
-    workers = int(flags["compile_workers_raw"])
-    if workers > 0:  # compile everything in threads; the main thread times what is ready, in order
-        from concurrent.futures import ThreadPoolExecutor
+        return cache[(task, it, ls)]
 
-        pool = ThreadPoolExecutor(workers, thread_name_prefix="bench-raw-compile")
+    if _TURN is not None:  # a procs=K child: compile everything first, then time alone on the device
         for task, (it, ls), batch in plan:
-            env = cache[(task, it, ls)]
+            env = env_of(task, it, ls)
+            if limit and time.time() - start > limit:
+                break
             if not isinstance(env, Exception):
-                compiles[(task, it, ls, batch)] = pool.submit(compile_raw, env, batch, steps, seed)
-    for task, (it, ls), batch in plan:
-        if limit and time.time() - start > limit:
-            print(f"max_seconds reached; skipping {task} batch {batch}", flush=True)
-            continue
-        row = {"task": task, "batch": batch, "steps": steps, "repeats": repeats,
-               "ls_iterations": ls, "solver_iterations": it}
-        try:
-            env = cache[(task, it, ls)]
-            if isinstance(env, Exception):
-                raise env
-            compiled = None
-            if (task, it, ls, batch) in compiles:
-                compiled, row["compile_s"] = compiles[(task, it, ls, batch)].result()
-                row["compile_note"] = f"compiled in one of {workers} threads, beside the others"
-            row.update(bench_raw_one(env, batch, steps, repeats, seed, compiled))
-            if compiled is not None:
-                row["compile_s_est"] = row["compile_s"]
-            if hasattr(env, "sys"):
-                row["opt"] = {"iterations": int(env.sys.opt.iterations),
-                              "ls_iterations": int(env.sys.opt.ls_iterations)}
-        except Exception as err:  # keep going: one failing size must not lose the others
-            row["error"] = f"{type(err).__name__}: {err}"
-        rec.add(row)
-        if "error" in row:
-            print(f"{task:26s} {_setting(row):10s} batch {batch:6d}  ERROR {row['error'][:200]}", flush=True)
-        else:
-            print(f"{task:26s} {_setting(row):10s} batch {batch:6d}  {row['steps_per_s']:12,.0f} steps/s"
-                  f"  {row['step_latency_ms']:8.2f} ms/step  compile {row['compile_s_est']:6.1f} s",
-                  flush=True)
-    if workers > 0:
-        pool.shutdown(wait=False, cancel_futures=True)
+                try:
+                    compiled[(task, it, ls, batch)] = compile_raw(env, batch, steps, seed)
+                except Exception as err:
+                    compiled[(task, it, ls, batch)] = err
+        _TURN.compiled()
+    with gpu_turn():
+        for task, (it, ls), batch in plan:
+            if limit and time.time() - start > limit:
+                print(f"max_seconds reached; skipping {task} batch {batch}", flush=True)
+                continue
+            row = {"task": task, "batch": batch, "steps": steps, "repeats": repeats,
+                   "ls_iterations": ls, "solver_iterations": it}
+            try:
+                env = env_of(task, it, ls)
+                if isinstance(env, Exception):
+                    raise env
+                pre = compiled.get((task, it, ls, batch))
+                if isinstance(pre, Exception):
+                    raise pre
+                row.update(bench_raw_one(env, batch, steps, repeats, seed, pre[0] if pre else None))
+                if pre:
+                    row["compile_s_est"] = row["compile_s"] = pre[1]
+                    row["compile_note"] = _TURN.note
+                if hasattr(env, "sys"):
+                    row["opt"] = {"iterations": int(env.sys.opt.iterations),
+                                  "ls_iterations": int(env.sys.opt.ls_iterations)}
+            except Exception as err:  # keep going: one failing size must not lose the others
+                row["error"] = f"{type(err).__name__}: {err}"
+            rec.add(row)
+            if "error" in row:
+                print(f"{task:26s} {_setting(row):10s} batch {batch:6d}  ERROR {row['error'][:200]}", flush=True)
+            else:
+                print(f"{task:26s} {_setting(row):10s} batch {batch:6d}  {row['steps_per_s']:12,.0f} steps/s"
+                      f"  {row['step_latency_ms']:8.2f} ms/step  compile {row['compile_s_est']:6.1f} s",
+                      flush=True)
 
 
 def _rollout_q(env, batch, steps, seed):
@@ -615,6 +633,138 @@ def install_compile_counter():
 
 def compiles_between(t0, t1):
     return sum(1 for t, _ in _COMPILES if t0 <= t <= t1)
+
+
+# =========================================================================== procs=K children
+
+class GpuTurn:
+    """A procs=K child's side of the coordination: `compiled()` marks this child compiled and waits
+    (at most wait_s) until every child has compiled or exited; `with turn:` holds the device lock
+    (fcntl on <sync>/device.lock), so timings run one child at a time."""
+
+    def __init__(self, sync_dir, n, index, wait_s):
+        self.sync, self.n, self.index, self.wait_s = sync_dir, int(n), int(index), float(wait_s)
+        self.note = f"compiled in one of {self.n} processes compiling at the same time; timed alone"
+        self._lock_file = None
+        import atexit
+
+        atexit.register(self._mark, "exited")
+
+    def _mark(self, what):
+        with open(os.path.join(self.sync, f"{what}-{self.index}"), "w") as f:
+            f.write(_now())
+
+    def _count(self):
+        names = os.listdir(self.sync)
+        return len({n.split("-", 1)[1] for n in names if n.startswith(("compiled-", "exited-"))})
+
+    def compiled(self):
+        self._mark("compiled")
+        t0 = time.time()
+        while self._count() < self.n and time.time() - t0 < self.wait_s:
+            time.sleep(0.2)
+
+    def __enter__(self):
+        import fcntl
+
+        self._lock_file = open(os.path.join(self.sync, "device.lock"), "w")
+        fcntl.flock(self._lock_file, fcntl.LOCK_EX)
+        return self
+
+    def __exit__(self, *exc):
+        import fcntl
+
+        fcntl.flock(self._lock_file, fcntl.LOCK_UN)
+        self._lock_file.close()
+        return False
+
+
+_TURN = None  # set in a procs=K child
+
+
+def gpu_turn():
+    """The device lock in a procs=K child, else nothing."""
+    import contextlib
+
+    return _TURN if _TURN is not None else contextlib.nullcontext()
+
+
+def child_words(mode, argv, group, out, sync, k, index):
+    keep = [w for w in argv[1:] if w.partition("=")[0] not in ("tasks", "out", "procs", "tag")]
+    return [sys.executable, "-m", "experiments.bench", mode, *keep, f"tasks={','.join(group)}",
+            f"out={out}", "procs=1", f"_sync={sync}", f"_procs={k}", f"_index={index}"]
+
+
+def run_children(mode, flags, argv):
+    """procs=K: the tasks split over K children (`tasks[i::K]`), started together, waited for (hard
+    limit: hard_seconds, else max_seconds + 120 s, else none); returns [(group, out dir, returncode)]."""
+    import subprocess
+    import tempfile
+
+    tasks = task_list(flags["tasks"])
+    k = max(1, min(int(flags["procs"]), len(tasks)))
+    groups = [tasks[i::k] for i in range(k)]
+    os.makedirs(flags["out"], exist_ok=True)
+    sync = tempfile.mkdtemp(prefix=".procs-", dir=flags["out"])
+    env = dict(os.environ, XLA_PYTHON_CLIENT_MEM_FRACTION=f"{0.9 / k:.3f}")
+    procs = []
+    for i, group in enumerate(groups):
+        out = os.path.join(sync, f"w{i}")
+        log = open(os.path.join(sync, f"w{i}.log"), "w")
+        cmd = child_words(mode, argv, group, out, sync, k, i)
+        procs.append((group, out, subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, env=env), log))
+    hard = float(flags["hard_seconds"]) or (float(flags["max_seconds"]) + 120 if float(flags["max_seconds"]) else 0)
+    t0, done = time.time(), []
+    for group, out, proc, log in procs:
+        try:
+            proc.wait(timeout=max(hard - (time.time() - t0), 1.0) if hard else None)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait()
+        log.close()
+        done.append((group, out, proc.returncode))
+        with open(log.name) as f:
+            lines = [ln for ln in f.read().splitlines() if "steps/s" in ln or "ERROR" in ln or "max_seconds" in ln]
+        print("\n".join(lines), flush=True)
+    return done, sync
+
+
+def _child_files(out, suffix):
+    if not os.path.isdir(out):
+        return []
+    return [os.path.join(out, n) for n in sorted(os.listdir(out)) if n.endswith(suffix)]
+
+
+def merge_raw_children(done, rec):
+    for group, out, rc in done:
+        rows = []
+        for path in _child_files(out, ".json"):
+            with open(path) as f:
+                rows += json.load(f)["results"]
+        for row in rows:
+            rec.doc["results"].append(dict(row, procs_child_returncode=rc))
+        if not rows:
+            for task in group:
+                rec.doc["results"].append({"task": task, "batch": 0, "ls_iterations": None,
+                                           "solver_iterations": None,
+                                           "error": f"child process ended (rc {rc}) before any result"})
+    rec.write()
+
+
+def merge_train_children(done, doc):
+    for group, out, rc in done:
+        seen = set()
+        for path in _child_files(out, "-throughput.json"):
+            with open(path) as f:
+                child = json.load(f)
+            for task, entry in child.get("train", {}).items():
+                doc.set("train", task, dict(entry, procs_child_returncode=rc))
+                seen.add(task)
+            for inv in child.get("invocations", []):
+                for text in inv.get("notes", []):
+                    doc.note(f"child {group}: {text}")
+        for task in set(group) - seen:
+            doc.set("train", task, {"error": f"not measured: child process ended (rc {rc}) first"})
 
 
 # =========================================================================== time budget
@@ -926,6 +1076,28 @@ def run_train(flags, doc, budget):
     host, the timed programs run on the device."""
     tasks = task_list(flags["tasks"])
     workers = int(flags["compile_workers"])
+    if _TURN is not None:  # a procs=K child: compile all its tasks, then time them alone on the device
+        prepared = []
+        for task in tasks:
+            if budget.allows("train"):
+                budget.begin("train", f"train {task} (compile)")
+                prepared.append((task, *prepare_train_task(flags, task)))
+                budget.end()
+            else:
+                doc.set("train", task, {"error": f"not compiled: max_seconds ({budget.elapsed():.0f} s)"})
+        _TURN.compiled()
+        with gpu_turn():
+            for task, row, prep in prepared:
+                budget.begin("train_measure", f"train {task}")
+                if prep is not None:
+                    row = measure_train_task(flags, row, prep)
+                row["compile_note"] = _TURN.note
+                budget.end()
+                del prep
+                doc.set("train", task, row)
+                _free_memory(clear=False)
+                _print_train(task, row)
+        return
     if workers <= 0:
         for task in tasks:
             if not budget.allows("train"):
@@ -1171,10 +1343,72 @@ def run_table3_4(flags, doc, budget):
     tasks = task_list(flags["tasks"])
     conc = max(1, int(flags["concurrency"]))
     total_steps = int(float(flags["total_steps"]))
-    root = tempfile.mkdtemp(prefix="table3_4-")  # run directories (checkpoints) stay out of `out`
+    # run directories (checkpoints): runs_dir (kept, and resumed by a later call) or a temporary one
+    root = flags["runs_dir"] or tempfile.mkdtemp(prefix="table3_4-")
+    os.makedirs(root, exist_ok=True)
     logs = os.path.join(flags["out"], "table3_4-logs")
     os.makedirs(logs, exist_ok=True)
     env = dict(os.environ, XLA_PYTHON_CLIENT_MEM_FRACTION=f"{0.9 / conc:.3f}")
+    mps = None
+    if flags["mps"] == "1":
+        mps, msg = start_mps(root)
+        doc.note(msg)
+        print(f"table3_4: {msg}", flush=True)
+        env.update(mps or {})
+    try:
+        _table3_4_loop(flags, doc, budget, tasks, conc, total_steps, root, logs, env, mps is not None)
+    finally:
+        if mps:
+            stop_mps(mps)
+
+
+def start_mps(root):
+    """Start an MPS control daemon (CUDA kernels of several processes then share the GPU at once,
+    instead of time-slicing) with its pipe and log folders under root, and check that a JAX client
+    runs through it. Returns (environment additions or None, message)."""
+    import shutil
+    import subprocess
+
+    exe = shutil.which("nvidia-cuda-mps-control")
+    if exe is None:
+        return None, "mps: nvidia-cuda-mps-control not found; processes time-slice the GPU"
+    extra = {"CUDA_MPS_PIPE_DIRECTORY": os.path.join(root, "mps-pipe"),
+             "CUDA_MPS_LOG_DIRECTORY": os.path.join(root, "mps-log")}
+    for d in extra.values():
+        os.makedirs(d, exist_ok=True)
+    env = dict(os.environ, **extra)
+    try:
+        started = subprocess.run([exe, "-d"], env=env, capture_output=True, text=True, timeout=30)
+        if started.returncode:
+            return None, f"mps: daemon did not start (rc {started.returncode}: {started.stderr[-300:]})"
+        check = subprocess.run([sys.executable, "-c", "import jax.numpy as j; print(float(j.ones(2).sum()))"],
+                               env=dict(env, XLA_PYTHON_CLIENT_PREALLOCATE="false"), capture_output=True,
+                               text=True, timeout=120)
+    except (OSError, subprocess.TimeoutExpired) as err:
+        stop_mps(extra)
+        return None, f"mps: {type(err).__name__}: {err}; processes time-slice the GPU"
+    if check.returncode or "2.0" not in check.stdout:
+        stop_mps(extra)
+        return None, f"mps: a JAX client failed through it ({check.stderr[-300:]}); processes time-slice the GPU"
+    return extra, f"mps: daemon running ({extra['CUDA_MPS_PIPE_DIRECTORY']}); sweeps share the GPU"
+
+
+def stop_mps(extra):
+    import shutil
+    import subprocess
+
+    exe = shutil.which("nvidia-cuda-mps-control")
+    if exe:
+        try:
+            subprocess.run([exe], input="quit\n", env=dict(os.environ, **extra), text=True,
+                           capture_output=True, timeout=30)
+        except (OSError, subprocess.TimeoutExpired):
+            pass
+
+
+def _table3_4_loop(flags, doc, budget, tasks, conc, total_steps, root, logs, env, mps_on):
+    import subprocess
+
     limit = float(flags["max_seconds"]) or float("inf")
     pending, running, done = list(tasks), {}, []
     t_start = time.perf_counter()
@@ -1231,7 +1465,7 @@ def run_table3_4(flags, doc, budget):
     extra = sum(r["run_s"] for r in done) * (f - 1.0) / conc
     total = {"measured_wall_s": wall, "tasks_planned": len(tasks), "tasks_done": len(done),
              "concurrency": conc, "total_steps": total_steps, "seeds": int(flags["seeds"]),
-             "num_envs": int(flags["num_envs"]), "measured": measured}
+             "num_envs": int(flags["num_envs"]), "measured": measured, "mps": mps_on, "runs_dir": root}
     if measured:
         total["table3_4_wall_s"] = wall
     elif done:
@@ -1247,9 +1481,18 @@ def run_table3_4(flags, doc, budget):
 
 
 def main(argv=None):
-    mode, flags = parse_flags(sys.argv[1:] if argv is None else argv)
+    global _TURN
+    words = list(sys.argv[1:] if argv is None else argv)
+    mode, flags = parse_flags(words)
     if flags["command_buffers"] == "1":  # before the backend starts; subprocesses inherit it
         xla_flags.enable_loop_command_buffers()
+    procs = int(flags["procs"])
+    if flags["_sync"]:
+        _TURN = GpuTurn(flags["_sync"], flags["_procs"], flags["_index"],
+                        wait_s=0.8 * (float(flags["max_seconds"]) or 1500.0))
+    elif procs > 1 or "table3_4" in mode.split(","):
+        # the children need the device memory; this process only merges (and runs other modes)
+        os.environ.setdefault("XLA_PYTHON_CLIENT_PREALLOCATE", "false")
     print(f"jax {jax.__version__} on {jax.devices()[0].device_kind} ({jax.devices()[0].platform})",
           flush=True)
     modes = [m for m in mode.split(",") if m]
@@ -1258,7 +1501,10 @@ def main(argv=None):
         raise SystemExit(f"unknown mode {bad or mode!r}; use one of {', '.join(MODES)} (comma-joined)")
     if modes in (["raw"], ["solver"]):
         rec = Recorder(flags["out"], mode, flags)
-        (run_raw if mode == "raw" else run_solver)(flags, rec)
+        if mode == "raw" and procs > 1 and not flags["_sync"]:
+            merge_raw_children(run_children("raw", flags, words)[0], rec)
+        else:
+            (run_raw if mode == "raw" else run_solver)(flags, rec)
         print(f"\nwrote {rec.json_path} and {rec.md_path}\n")
         print(rec.markdown(), flush=True)
         return
@@ -1273,7 +1519,9 @@ def main(argv=None):
     if "train" in modes and int(flags["compile_workers"]) > 0 and flags["early_compiles"] == "1":
         start_train_compiles(flags)  # before the other modes: their run overlaps these compiles
     for m in modes:
-        if m == "train":
+        if m == "train" and procs > 1 and not flags["_sync"]:
+            merge_train_children(run_children("train", flags, words)[0], doc)
+        elif m == "train":
             run_train(flags, doc, budget)
         elif m == "brax_ppo":
             run_ppo(flags, doc, budget)

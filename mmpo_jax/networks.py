@@ -19,6 +19,38 @@ import numpy as np
 _LOG_2PI = float(np.log(2.0 * np.pi))
 
 
+def orthogonal(scale: float = 1.0) -> Callable:
+    """Orthogonal kernel initialiser (Saxe et al. 2014; OpenAI baselines' `ortho_init`) without LAPACK.
+
+    For a kernel [in, out]: draw a Gaussian [max, min] matrix, orthonormalise its columns by
+    Gram-Schmidt with re-orthogonalisation (CGS2; the Q of its QR with R's diagonal positive, i.e. a
+    Haar-distributed orthogonal matrix, as `flax.linen.initializers.orthogonal`), transpose when
+    in < out, multiply by `scale`. Why not flax's: its QR is a LAPACK custom call, and on XLA:CPU a
+    program holding it beside a wide vmapped env reset (e.g. init of 2 runs x 64 MJX envs) deadlocks
+    the CPU thread pool. Only elementwise ops and small matmuls here.
+    """
+
+    def init(key: jax.Array, shape: Sequence[int], dtype=jnp.float32) -> jax.Array:
+        if len(shape) != 2:
+            raise ValueError(f"orthogonal init takes a 2-D kernel shape, got {tuple(shape)}")
+        n_in, n_out = int(shape[0]), int(shape[1])
+        m, n = max(n_in, n_out), min(n_in, n_out)
+        a = jax.random.normal(key, (m, n), jnp.float32)
+
+        def column(q, j):
+            earlier = (jnp.arange(n) < j).astype(q.dtype)  # columns 0..j-1 are already orthonormal
+            v = q[:, j]
+            for _ in range(2):  # CGS2: a second pass removes what rounding left of the projections
+                v = v - q @ ((q.T @ v) * earlier)
+            return q.at[:, j].set(v / jnp.linalg.norm(v)), None
+
+        q, _ = jax.lax.scan(column, a, jnp.arange(n))
+        q = q if n_in >= n_out else q.T
+        return (scale * q).astype(dtype)
+
+    return init
+
+
 class MLP(nn.Module):
     """Fully connected ReLU network with a linear output layer."""
 
@@ -29,10 +61,10 @@ class MLP(nn.Module):
     @nn.compact
     def __call__(self, x: jax.Array) -> jax.Array:
         for width in self.hidden:
-            x = nn.Dense(width, kernel_init=nn.initializers.orthogonal(np.sqrt(2.0)),
+            x = nn.Dense(width, kernel_init=orthogonal(np.sqrt(2.0)),
                          bias_init=nn.initializers.zeros)(x)
             x = nn.relu(x)
-        return nn.Dense(self.out, kernel_init=nn.initializers.orthogonal(self.out_gain),
+        return nn.Dense(self.out, kernel_init=orthogonal(self.out_gain),
                         bias_init=nn.initializers.zeros)(x)
 
 

@@ -114,3 +114,22 @@ def test_sweep_command_and_flags():
             "epochs=2"} <= set(cmd)
     with pytest.raises(SystemExit):
         bench.parse_flags(["train", "bogus=1"])
+
+
+def test_procs_children_compile_together_and_time_alone(tmp_path):
+    """procs=2: two child processes, their rows merged into one file; every timing window is disjoint
+    from the other child's (the device lock), and both compiled before either timed (the barrier)."""
+    out = str(tmp_path)
+    bench.main(["raw", "tasks=point_mass,point_mass", "batches=2,1", "steps=5", "repeats=1", "procs=2",
+                f"out={out}"])
+    (path,) = [p for p in os.listdir(out) if p.endswith(".json")]
+    with open(os.path.join(out, path)) as f:
+        rows = json.load(f)["results"]
+    assert len(rows) == 4 and all("error" not in r for r in rows)
+    assert all(r["procs_child_returncode"] == 0 and "timed alone" in r["compile_note"] for r in rows)
+    windows = sorted(r["device_window"] for r in rows)
+    for (a0, a1), (b0, b1) in zip(windows, windows[1:]):
+        assert a1 <= b0  # no two measurements on the device at once
+    (sync,) = [p for p in os.listdir(out) if p.startswith(".procs-")]
+    marks = os.listdir(os.path.join(out, sync))
+    assert {"compiled-0", "compiled-1", "exited-0", "exited-1"} <= set(marks)
