@@ -1443,6 +1443,12 @@ def _table3_4_loop(flags, doc, budget, tasks, conc, total_steps, root, logs, env
             del running[task]
             row = {"task": task, "wall_s": wall, "total_steps": total_steps, "returncode": proc.returncode,
                    "command": " ".join(cmd[1:]), "concurrency": conc, "log": os.path.join(logs, f"{task}.log"), "run_dir": out}
+            with open(row["log"]) as fh:  # a resumed sweep's wall holds only the rest of the protocol
+                resumed = [ln for ln in fh.read().splitlines()
+                           if "resumed from checkpoint" in ln or "already finished" in ln]
+            if resumed:
+                row["resumed"] = resumed
+                row["note"] = "resumed from a checkpoint of an earlier call: add that call's wall time"
             if proc.returncode == 0:
                 try:
                     c, r, steps, e = _sweep_timing(out, task)
@@ -1461,11 +1467,17 @@ def _table3_4_loop(flags, doc, budget, tasks, conc, total_steps, root, logs, env
             print(f"table3_4: {task} finished in {wall:.0f} s (rc {proc.returncode})", flush=True)
     wall = time.perf_counter() - t_start
     f = FULL_TOTAL_STEPS / total_steps
-    measured = total_steps == FULL_TOTAL_STEPS and len(done) == len(tasks) and len(tasks) == len(envs.NAMES)
+    resumed = [r["task"] for r in done if r.get("resumed")]
+    measured = (total_steps == FULL_TOTAL_STEPS and len(done) == len(tasks) and len(tasks) == len(envs.NAMES)
+                and not resumed)
     extra = sum(r["run_s"] for r in done) * (f - 1.0) / conc
     total = {"measured_wall_s": wall, "tasks_planned": len(tasks), "tasks_done": len(done),
              "concurrency": conc, "total_steps": total_steps, "seeds": int(flags["seeds"]),
-             "num_envs": int(flags["num_envs"]), "measured": measured, "mps": mps_on, "runs_dir": root}
+             "num_envs": int(flags["num_envs"]), "measured": measured, "mps": mps_on, "runs_dir": root,
+             "resumed_tasks": resumed}
+    if resumed:
+        total["note"] = ("some tasks resumed from an earlier call's checkpoints: the protocol's wall time is "
+                         "this call's plus the earlier call's")
     if measured:
         total["table3_4_wall_s"] = wall
     elif done:

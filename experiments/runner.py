@@ -244,8 +244,9 @@ def run_job(spec: SweepSpec, task: str, group, runs: range, ck_dir: str, progres
         return jax.device_put(sharding.pad(flat, D), sh)
 
     vrun = lambda n: jax.vmap(lambda s, h: trainer.run(s, h, n))  # noqa: E731
-    # init runs on one device, then is spread: on CPU a sharded init deadlocks (the batched LAPACK QR
-    # of the orthogonal initialiser waits for a thread pool that the per-device executions fill)
+    # init runs on one device, then is spread. (A sharded CPU init used to deadlock: LAPACK's QR in
+    # flax's orthogonal initialiser waited for a thread pool the per-device executions filled; the
+    # networks now use networks.orthogonal, which has no LAPACK call. One-device init is kept: cheap.)
     states = jax.device_put(jax.jit(jax.vmap(trainer.init))(*jax.device_get((hps, keys))), sh)
     names = sorted(jax.eval_shape(lambda s, h: vrun(1)(s, h)[1], states, hps))
 

@@ -133,3 +133,21 @@ def test_procs_children_compile_together_and_time_alone(tmp_path):
     (sync,) = [p for p in os.listdir(out) if p.startswith(".procs-")]
     marks = os.listdir(os.path.join(out, sync))
     assert {"compiled-0", "compiled-1", "exited-0", "exited-1"} <= set(marks)
+
+
+def test_table3_4_mode_runs_a_sweep_and_flags_a_resumed_one(tmp_path):
+    """table3_4 end to end on the toy (a sweep subprocess per task): wall, compile and run times are
+    recorded; a second call on the same runs_dir finds the work done and says the wall is partial."""
+    out, runs = str(tmp_path / "out"), str(tmp_path / "runs")
+    words = ["table3_4", "tasks=point_mass", "total_steps=4096", "seeds=1", "num_envs=4", "mps=1",
+             f"runs_dir={runs}", "sweep_args=eval_episodes=2;steps_per_iter=256;minibatch_size=64", f"out={out}"]
+    bench.main(words)
+    first = _load(out)["table3_4"]
+    row = first["point_mass"]
+    assert row["returncode"] == 0 and row["compile_s"] > 0 and row["run_s"] > 0 and "resumed" not in row
+    assert first["_total"]["tasks_done"] == 1 and not first["_total"]["resumed_tasks"]
+    assert not first["_total"]["mps"]  # no MPS daemon on a CPU machine: noted, plain processes
+    bench.main(words)
+    second = _load(out)["table3_4"]
+    assert second["point_mass"]["resumed"] and second["_total"]["resumed_tasks"] == ["point_mass"]
+    assert second["_total"]["measured"] is False
