@@ -41,6 +41,9 @@ Flags
   Every combination is measured.
 - command_buffers (1): XLA_FLAGS gets mmpo_jax.xla_flags.LOOP_COMMAND_BUFFERS (GPU while loops as
   CUDA-graph conditionals) before JAX starts, as experiments.sweep does; 0 leaves XLA_FLAGS alone.
+- disable (raw mode; `none`): comma list of MJX DisableBit sets ('+'-joined), e.g.
+  `disable=none,contact,constraint`: where a step's latency goes (collision and contacts, the
+  constraint solver). Diagnostic only: with parts switched off it is not the task.
 - procs (1; raw and train modes): K > 1 splits the tasks over K child processes that compile at the
   same time (XLA compiles on the host; threads do not help, Python tracing holds the GIL) and then,
   once all have compiled, take turns on the device (a file lock): every timing runs alone. Their
@@ -106,6 +109,7 @@ DEFAULTS = {
     "ls_iterations": "8",
     "command_buffers": "1",
     "procs": "1",
+    "disable": "none",
     "mps": "0",
     "runs_dir": "",
     "_sync": "",
@@ -193,10 +197,25 @@ def environment_info():
     }
 
 
-def make_env(task, ls_iterations=None, solver_iterations=None):
+def make_env(task, ls_iterations=None, solver_iterations=None, disable="none"):
+    """envs.make with solver options; `disable` ('none' or '+'-joined MJX DisableBit names, e.g.
+    'contact' or 'constraint') switches physics parts off: a diagnostic of where a step's time goes,
+    not the task any more."""
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
-        return envs.make(task, ls_iterations=ls_iterations, solver_iterations=solver_iterations)
+        env = envs.make(task, ls_iterations=ls_iterations, solver_iterations=solver_iterations)
+    if disable != "none":
+        from mujoco import mjx
+
+        bits = 0
+        for name in disable.split("+"):
+            if not hasattr(mjx.DisableBit, name.upper()):
+                raise SystemExit(f"bad disable={name!r}; MJX DisableBit names: "
+                                 f"{[n.lower() for n in dir(mjx.DisableBit) if n.isupper()]}")
+            bits |= int(getattr(mjx.DisableBit, name.upper()))
+        sys_ = env.brax_env.sys
+        env.brax_env.sys = sys_.replace(opt=sys_.opt.replace(disableflags=int(sys_.opt.disableflags) | bits))
+    return env
 
 
 def make_raw_runner(env, batch, steps):
@@ -318,7 +337,9 @@ class Recorder:
 def _setting(row):
     ls = row["ls_iterations"] if row["ls_iterations"] is not None else "brax"
     it = row["solver_iterations"] if row["solver_iterations"] is not None else "brax"
-    return f"it={it} ls={ls}" if it != "brax" else f"ls={ls}"
+    text = f"it={it} ls={ls}" if it != "brax" else f"ls={ls}"
+    off = row.get("disable", "none")
+    return text if off == "none" else f"{text} -{off}"
 
 
 def raw_table(rows):
@@ -342,7 +363,8 @@ def run_raw(flags, rec):
     tasks = task_list(flags["tasks"])
     batches = [int(b) for b in flags["batches"].split(",")]
     settings = list(itertools.product(_ints_or_default(flags["solver_iterations"]),
-                                      _ints_or_default(flags["ls_iterations"])))
+                                      _ints_or_default(flags["ls_iterations"]),
+                                      [d for d in flags["disable"].split(",") if d]))
     steps, repeats, seed = int(flags["steps"]), int(flags["repeats"]), int(flags["seed"])
     if flags["order"] == "task_outer":
         plan = [(t, s, b) for t in tasks for s in settings for b in batches]
@@ -351,37 +373,37 @@ def run_raw(flags, rec):
     start, limit = time.time(), float(flags["max_seconds"])
     cache, compiled = {}, {}
 
-    def env_of(task, it, ls):
-        if (task, it, ls) not in cache:
+    def env_of(task, it, ls, off):
+        if (task, it, ls, off) not in cache:
             try:
-                cache[(task, it, ls)] = make_env(task, ls, it)
+                cache[(task, it, ls, off)] = make_env(task, ls, it, off)
             except Exception as err:  # recorded in each of its rows
-                cache[(task, it, ls)] = err
-        return cache[(task, it, ls)]
+                cache[(task, it, ls, off)] = err
+        return cache[(task, it, ls, off)]
 
     if _TURN is not None:  # a procs=K child: compile everything first, then time alone on the device
-        for task, (it, ls), batch in plan:
-            env = env_of(task, it, ls)
+        for task, (it, ls, off), batch in plan:
+            env = env_of(task, it, ls, off)
             if limit and time.time() - start > limit:
                 break
             if not isinstance(env, Exception):
                 try:
-                    compiled[(task, it, ls, batch)] = compile_raw(env, batch, steps, seed)
+                    compiled[(task, it, ls, off, batch)] = compile_raw(env, batch, steps, seed)
                 except Exception as err:
-                    compiled[(task, it, ls, batch)] = err
+                    compiled[(task, it, ls, off, batch)] = err
         _TURN.compiled()
     with gpu_turn():
-        for task, (it, ls), batch in plan:
+        for task, (it, ls, off), batch in plan:
             if limit and time.time() - start > limit:
                 print(f"max_seconds reached; skipping {task} batch {batch}", flush=True)
                 continue
             row = {"task": task, "batch": batch, "steps": steps, "repeats": repeats,
-                   "ls_iterations": ls, "solver_iterations": it}
+                   "ls_iterations": ls, "solver_iterations": it, "disable": off}
             try:
-                env = env_of(task, it, ls)
+                env = env_of(task, it, ls, off)
                 if isinstance(env, Exception):
                     raise env
-                pre = compiled.get((task, it, ls, batch))
+                pre = compiled.get((task, it, ls, off, batch))
                 if isinstance(pre, Exception):
                     raise pre
                 row.update(bench_raw_one(env, batch, steps, repeats, seed, pre[0] if pre else None))
@@ -390,7 +412,8 @@ def run_raw(flags, rec):
                     row["compile_note"] = _TURN.note
                 if hasattr(env, "sys"):
                     row["opt"] = {"iterations": int(env.sys.opt.iterations),
-                                  "ls_iterations": int(env.sys.opt.ls_iterations)}
+                                  "ls_iterations": int(env.sys.opt.ls_iterations),
+                                  "disableflags": int(env.sys.opt.disableflags)}
             except Exception as err:  # keep going: one failing size must not lose the others
                 row["error"] = f"{type(err).__name__}: {err}"
             rec.add(row)
@@ -1552,5 +1575,16 @@ def main(argv=None):
         os._exit(0)
 
 
+def cli():
+    """`python -m experiments.bench`: bad input (a SystemExit carrying a message) exits with status 2."""
+    try:
+        main()
+    except SystemExit as stop:
+        if isinstance(stop.code, str):
+            print(f"error: {stop.code}", file=sys.stderr)
+            sys.exit(2)
+        raise
+
+
 if __name__ == "__main__":
-    main()
+    cli()

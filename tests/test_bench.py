@@ -151,3 +151,25 @@ def test_table3_4_mode_runs_a_sweep_and_flags_a_resumed_one(tmp_path):
     second = _load(out)["table3_4"]
     assert second["point_mass"]["resumed"] and second["_total"]["resumed_tasks"] == ["point_mass"]
     assert second["_total"]["measured"] is False
+
+
+def test_raw_disable_variants_and_bad_name(tmp_path, capsys):
+    """disable=none,constraint: one row per variant with the MJX disable bit set; a bad name exits 2."""
+    out = str(tmp_path)
+    bench.main(["raw", "tasks=inverted_pendulum", "batches=2", "steps=3", "repeats=1",
+                "disable=none,constraint", f"out={out}"])
+    (path,) = [p for p in os.listdir(out) if p.endswith(".json")]
+    with open(os.path.join(out, path)) as f:
+        rows = {r["disable"]: r for r in json.load(f)["results"]}
+    from mujoco import mjx
+
+    assert set(rows) == {"none", "constraint"}
+    assert rows["constraint"]["opt"]["disableflags"] & int(mjx.DisableBit.CONSTRAINT)
+    assert not rows["none"]["opt"]["disableflags"] & int(mjx.DisableBit.CONSTRAINT)
+    assert all(r["steps_per_s"] > 0 for r in rows.values())
+    import subprocess
+    import sys
+
+    bad = subprocess.run([sys.executable, "-m", "experiments.bench", "raw", "tasks=inverted_pendulum",
+                          "disable=nope", f"out={out}/bad"], capture_output=True, text=True, timeout=300)
+    assert bad.returncode == 2 and "bad disable='nope'" in bad.stderr
