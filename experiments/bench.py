@@ -218,6 +218,15 @@ def make_env(task, ls_iterations=None, solver_iterations=None, disable="none"):
     return env
 
 
+def _opt(env):
+    """The MJX solver options of an env (ours or brax's), None for the toy."""
+    if hasattr(env, "sys"):
+        o = env.sys.opt
+        return {"iterations": int(o.iterations), "ls_iterations": int(o.ls_iterations),
+                "disableflags": int(o.disableflags)}
+    return None
+
+
 def make_raw_runner(env, batch, steps):
     """jit((state, key) -> (state, reward sum)): scan `steps` vmapped steps with random actions."""
     step = jax.vmap(env.step)
@@ -261,13 +270,27 @@ def _block(x):
 
 
 def compile_raw(env, batch, steps, seed):
-    """Trace, lower and compile the raw runner of (env, batch) without touching the device:
-    (compiled runner, seconds). Thread-safe, so several can compile at once."""
-    t0 = time.perf_counter()
+    """Lower and compile the raw runner of (env, batch) from abstract shapes, without touching the
+    device: (compiled runner, seconds of `lower().compile()`)."""
     run = make_raw_runner(env, batch, steps)
     state = jax.eval_shape(lambda k: initial_batch(env, batch, k), _key(seed))
+    t0 = time.perf_counter()
     compiled = run.lower(state, jax.ShapeDtypeStruct((2,), jnp.uint32)).compile()
     return compiled, time.perf_counter() - t0
+
+
+def _time_calls(run, state, key, repeats):
+    """One first call, then `repeats` steady calls of run(state, key_i), each blocked on:
+    (first_s, [steady seconds], final reward sum)."""
+    t0 = time.perf_counter()
+    state, total = _block(run(state, jax.random.fold_in(key, 0)))
+    first_s = time.perf_counter() - t0
+    times = []
+    for i in range(repeats):
+        t0 = time.perf_counter()
+        state, total = _block(run(state, jax.random.fold_in(key, i + 1)))
+        times.append(time.perf_counter() - t0)
+    return first_s, times, total
 
 
 def bench_raw_one(env, batch, steps, repeats, seed, compiled=None):
@@ -279,14 +302,7 @@ def bench_raw_one(env, batch, steps, repeats, seed, compiled=None):
     t0 = time.perf_counter()
     state = _block(initial_batch(env, batch, key))
     reset_s = time.perf_counter() - t0
-    t0 = time.perf_counter()
-    state, total = _block(run(state, jax.random.fold_in(key, 0)))
-    first_s = time.perf_counter() - t0
-    times = []
-    for i in range(repeats):
-        t0 = time.perf_counter()
-        state, total = _block(run(state, jax.random.fold_in(key, i + 1)))
-        times.append(time.perf_counter() - t0)
+    first_s, times, total = _time_calls(run, state, key, repeats)
     best = min(times) if times else first_s
     window.append(time.time())
     return {
@@ -411,9 +427,7 @@ def run_raw(flags, rec):
                     row["compile_s_est"] = row["compile_s"] = pre[1]
                     row["compile_note"] = _TURN.note
                 if hasattr(env, "sys"):
-                    row["opt"] = {"iterations": int(env.sys.opt.iterations),
-                                  "ls_iterations": int(env.sys.opt.ls_iterations),
-                                  "disableflags": int(env.sys.opt.disableflags)}
+                    row["opt"] = _opt(env)
             except Exception as err:  # keep going: one failing size must not lose the others
                 row["error"] = f"{type(err).__name__}: {err}"
             rec.add(row)
@@ -470,8 +484,7 @@ def run_solver(flags, rec):
             row = {"task": task, "ls_iterations": ls, "solver_iterations": it, "batch": batch,
                    "steps": steps, "first_call_s": first, "best_s": min(times),
                    "step_latency_ms": 1e3 * min(times) / steps,
-                   "opt": {"iterations": int(env.sys.opt.iterations),
-                           "ls_iterations": int(env.sys.opt.ls_iterations)}}
+                   "opt": _opt(env)}
             ret = rew.sum(0)  # [B] return of each env over the window
             if base is None:
                 base, base_ret = q, ret
@@ -837,12 +850,6 @@ class Budget:
 
 # =========================================================================== train mode
 
-def _opt(env):
-    if hasattr(env, "sys"):
-        return {"iterations": int(env.sys.opt.iterations), "ls_iterations": int(env.sys.opt.ls_iterations)}
-    return None
-
-
 def _single_ls(flags):
     vals = _ints_or_default(flags["ls_iterations"])
     if len(vals) != 1:
@@ -914,24 +921,15 @@ def time_training(static, env, hps, iterations, repeats, seed=0):
 def prepare_raw(env, batch, steps, seed=0):
     """Initial batch and the compiled raw runner; `lower().compile()` timed as compile_s."""
     key = _key(seed)
-    run = make_raw_runner(env, batch, steps)
+    compiled, compile_s = compile_raw(env, batch, steps, seed)
     state = _block(initial_batch(env, batch, key))
-    t0 = time.perf_counter()
-    compiled = run.lower(state, key).compile()
     return {"compiled": compiled, "state": state, "key": key, "batch": batch, "steps": steps,
-            "compile_s": time.perf_counter() - t0}
+            "compile_s": compile_s}
 
 
 def measure_raw(prep, repeats):
     compiled, state, key = prep.pop("compiled"), prep.pop("state"), prep["key"]
-    t0 = time.perf_counter()
-    state, total = _block(compiled(state, jax.random.fold_in(key, 0)))
-    first_s = time.perf_counter() - t0
-    times = []
-    for i in range(max(repeats, 1)):
-        t0 = time.perf_counter()
-        state, total = _block(compiled(state, jax.random.fold_in(key, i + 1)))
-        times.append(time.perf_counter() - t0)
+    first_s, times, total = _time_calls(compiled, state, key, max(repeats, 1))
     best = min(times)
     return {"compile_s": prep["compile_s"], "first_call_s": first_s, "steady_s": times, "best_s": best,
             "sps": prep["batch"] * prep["steps"] / best, "step_latency_ms": 1e3 * best / prep["steps"],
@@ -1248,7 +1246,7 @@ def bench_brax_ppo(flags, task):
             warnings.simplefilter("ignore")
             env = brax_envs.get_environment(task, backend="mjx")
         envs._set_solver_options(env, None, ls)
-        row["opt"] = {"iterations": int(env.sys.opt.iterations), "ls_iterations": int(env.sys.opt.ls_iterations)}
+        row["opt"] = _opt(env)
         t_start = time.perf_counter()
 
         def progress(step, metrics):
