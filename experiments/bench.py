@@ -69,6 +69,12 @@ Flags of train / brax_ppo / table3_4
   training metrics, no evaluation runs), brax_steps (0 = one brax training step per epoch),
   ppo_iterations (4, per timed chunk of ours).
 - concurrency (1), sweep_args (extra sweep words, `;`-separated), seeds (6).
+- presets (table3_4 mode; `table3.4`): comma list of experiments.presets names. Table 3.4's tasks come
+  first; every other preset adds one sweep per task and algorithm group (`preset=P env=T algo=A`,
+  run directory <runs_dir>/<P>/<T>__<A>), queued behind them at the same concurrency, so the GPU
+  never holds more than `concurrency` sweeps: Table 3.4's wall (the time its last task ended) is
+  measured under the same load as without them. Their rows go to the `presets` section.
+  concurrency_after (0 = concurrency): the number of sweeps at a time once Table 3.4's have all ended.
 - runs_dir: where the sweeps' run directories go (default: a temporary folder); a later call with the
   same runs_dir resumes them from their checkpoints. mps (0): 1 starts an MPS daemon for the sweeps
   (kernels of the concurrent processes share the GPU instead of time-slicing), falling back to plain
@@ -143,6 +149,8 @@ DEFAULTS = {
     "brax_run_evals": "1",
     "brax_steps": "0",
     "concurrency": "1",
+    "presets": "table3.4",
+    "concurrency_after": "0",
     "seeds": "6",
     "sweep_args": "",
     "hard_seconds": "0",
@@ -517,7 +525,7 @@ def solver_table(rows):
 
 # =========================================================================== results file (new modes)
 
-SECTIONS = ("train", "brax_ppo", "ours_ppo_same_config", "table3_4")
+SECTIONS = ("train", "brax_ppo", "ours_ppo_same_config", "table3_4", "presets")
 
 
 def _jsonable(x):
@@ -647,6 +655,18 @@ def throughput_markdown(doc):
                        f"{tot.get('tasks_done')}/{tot.get('tasks_planned')} tasks, concurrency "
                        f"{tot.get('concurrency')}, total_steps {tot.get('total_steps')}); measured wall of this "
                        f"invocation {_f(tot.get('measured_wall_s'), '.1f')} s")
+    pre = doc.get("presets", {})
+    if pre:
+        out += ["", "## presets run beside Table 3.4 (same queue, same concurrency)", "",
+                "| preset/task/algo | total_steps | wall s | compile s | run s | eval s | note |",
+                "|---|---:|---:|---:|---:|---:|---|"]
+        for key, r in pre.items():
+            if key == "_total":
+                continue
+            note = r.get("error") or ("resumed" if r.get("resumed") else "")
+            out.append(f"| {key} | {r.get('total_steps', '')} | {_f(r.get('wall_s'), '.1f')} | "
+                       f"{_f(r.get('compile_s'), '.1f')} | {_f(r.get('run_s'), '.1f')} | {_f(r.get('eval_s'), '.1f')} | "
+                       f"{note[:80]} |")
     return "\n".join(out) + "\n"
 
 
@@ -1336,11 +1356,41 @@ def run_ppo(flags, doc, budget, sides=None):
 FULL_TOTAL_STEPS = 1_000_000
 
 
-def sweep_command(flags, task, out):
-    words = ["preset=table3.4", f"env={task}", f"total_steps={int(float(flags['total_steps']))}",
+def sweep_command(flags, task, out, preset="table3.4", algo=None):
+    words = [f"preset={preset}", f"env={task}", f"total_steps={int(float(flags['total_steps']))}",
              f"num_envs={int(flags['num_envs'])}", f"seeds={int(flags['seeds'])}", f"out={out}", "progress=on"]
+    words += [f"algo={algo}"] if algo else []
     words += [w for w in flags["sweep_args"].split(";") if w]
     return [sys.executable, "-m", "experiments.sweep", *words]
+
+
+def protocol_jobs(flags, root):
+    """The sweeps of the table3_4 mode, in start order: Table 3.4's tasks (section `table3_4`, key =
+    task, run dir <root>/<task>), then per other preset, task and group (section `presets`, key =
+    `<preset>/<task>/<algo>`, run dir <root>/<preset>/<task>__<algo>)."""
+    from experiments import presets as presets_lib
+
+    names = [p for p in flags["presets"].split(",") if p]
+    bad = [p for p in names if p not in presets_lib.PRESETS]
+    if bad or not names:
+        raise SystemExit(f"bad presets={flags['presets']!r}; valid choices: {', '.join(presets_lib.PRESETS)}")
+    tasks = task_list(flags["tasks"])
+    jobs = []
+    for name in names:
+        preset = presets_lib.PRESETS[name]
+        for task in tasks:
+            if name == "table3.4":
+                out = os.path.join(root, task)
+                jobs.append({"section": "table3_4", "key": task, "task": task, "out": out,
+                             "cmd": sweep_command(flags, task, out)})
+                continue
+            if task not in preset.tasks and task in envs.NAMES:
+                continue  # e.g. fig4.2 has no swimmer
+            for algo in dict.fromkeys(g.algo for g in preset.groups):
+                out = os.path.join(root, name, f"{task}__{algo}")
+                jobs.append({"section": "presets", "key": f"{name}/{task}/{algo}", "task": task, "out": out,
+                             "cmd": sweep_command(flags, task, out, preset=name, algo=algo)})
+    return jobs
 
 
 def _sweep_timing(out, task):
@@ -1361,15 +1411,16 @@ def run_table3_4(flags, doc, budget):
     import subprocess
     import tempfile
 
-    tasks = task_list(flags["tasks"])
     conc = max(1, int(flags["concurrency"]))
     total_steps = int(float(flags["total_steps"]))
     # run directories (checkpoints): runs_dir (kept, and resumed by a later call) or a temporary one
     root = flags["runs_dir"] or tempfile.mkdtemp(prefix="table3_4-")
+    jobs = protocol_jobs(flags, root)
     os.makedirs(root, exist_ok=True)
     logs = os.path.join(flags["out"], "table3_4-logs")
     os.makedirs(logs, exist_ok=True)
-    env = dict(os.environ, XLA_PYTHON_CLIENT_MEM_FRACTION=f"{0.9 / conc:.3f}")
+    most = max(conc, int(flags["concurrency_after"]))
+    env = dict(os.environ, XLA_PYTHON_CLIENT_MEM_FRACTION=f"{0.9 / most:.3f}")
     mps = None
     if flags["mps"] == "1":
         mps, msg = start_mps(root)
@@ -1377,7 +1428,7 @@ def run_table3_4(flags, doc, budget):
         print(f"table3_4: {msg}", flush=True)
         env.update(mps or {})
     try:
-        _table3_4_loop(flags, doc, budget, tasks, conc, total_steps, root, logs, env, mps is not None)
+        _table3_4_loop(flags, doc, budget, jobs, conc, total_steps, root, logs, env, mps is not None)
     finally:
         if mps:
             stop_mps(mps)
@@ -1427,28 +1478,56 @@ def stop_mps(extra):
             pass
 
 
-def _table3_4_loop(flags, doc, budget, tasks, conc, total_steps, root, logs, env, mps_on):
+def _job_row(job, proc, wall, over, conc, total_steps, log_path):
+    """The results row of one finished (or stopped) sweep subprocess."""
+    row = {"task": job["task"], "wall_s": wall, "total_steps": total_steps, "returncode": proc.returncode,
+           "command": " ".join(job["cmd"][1:]), "concurrency": conc, "log": log_path, "run_dir": job["out"]}
+    with open(log_path) as fh:  # a resumed sweep's wall holds only the rest of the protocol
+        resumed = [ln for ln in fh.read().splitlines() if "resumed from checkpoint" in ln or "already finished" in ln]
+    if resumed:
+        row["resumed"] = resumed
+        row["note"] = "resumed from a checkpoint of an earlier call: add that call's wall time"
+    if proc.returncode == 0:
+        try:
+            c, r, steps, e = _sweep_timing(job["out"], job["task"])
+            row.update({"compile_s": c, "run_s": r, "env_steps": steps, "eval_s": e})
+            row["projected_wall_s"] = wall + r * (FULL_TOTAL_STEPS / total_steps - 1.0)
+            row["projected"] = total_steps != FULL_TOTAL_STEPS
+        except Exception as err:
+            row["error"] = f"timing unreadable: {type(err).__name__}: {err}"
+    else:
+        with open(log_path) as fh:
+            tail = fh.read()[-600:]
+        row["error"] = ("killed at max_seconds" if over else f"exit {proc.returncode}") + f": {tail}"
+    return row
+
+
+def _table3_4_loop(flags, doc, budget, jobs, conc, total_steps, root, logs, env, mps_on):
     import subprocess
 
     limit = float(flags["max_seconds"]) or float("inf")
-    pending, running, done = list(tasks), {}, []
+    pending, running, done = list(jobs), {}, []
     t_start = time.perf_counter()
+    t34_keys = {j["key"] for j in jobs if j["section"] == "table3_4"}
+    t34_end = None
+    conc_after = int(flags["concurrency_after"]) or conc
     while pending or running:
-        while pending and len(running) < conc and budget.allows("table3_4_none"):
-            task = pending.pop(0)
-            out = os.path.join(root, task)
-            cmd = sweep_command(flags, task, out)
-            log = open(os.path.join(logs, f"{task}.log"), "w")
-            proc = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, env=env)
-            running[task] = (proc, time.perf_counter(), out, log, cmd)
-            print(f"table3_4: started {task} ({len(running)} running)", flush=True)
+        cap = conc if t34_end is None and t34_keys else conc_after
+        while pending and len(running) < cap and budget.allows("table3_4_none"):
+            job = pending.pop(0)
+            log_path = os.path.join(logs, job["key"].replace("/", "__") + ".log")
+            os.makedirs(os.path.dirname(job["out"]) or ".", exist_ok=True)
+            log = open(log_path, "w")
+            proc = subprocess.Popen(job["cmd"], stdout=log, stderr=subprocess.STDOUT, env=env)
+            running[job["key"]] = (job, proc, time.perf_counter(), log, log_path)
+            print(f"table3_4: started {job['key']} ({len(running)} running)", flush=True)
         if pending and not budget.allows("table3_4_none") and not running:
-            for task in pending:
-                doc.set("table3_4", task, {"error": "not started: max_seconds", "total_steps": total_steps})
+            for job in pending:
+                doc.set(job["section"], job["key"], {"error": "not started: max_seconds", "total_steps": total_steps})
             pending = []
         time.sleep(0.5)
-        for task in list(running):
-            proc, t0, out, log, cmd = running[task]
+        for key in list(running):
+            job, proc, t0, log, log_path = running[key]
             over = budget.elapsed() > limit + 1e-9 and limit < float("inf")
             if proc.poll() is None and not over:
                 continue
@@ -1461,38 +1540,36 @@ def _table3_4_loop(flags, doc, budget, tasks, conc, total_steps, root, logs, env
                     proc.wait()
             log.close()
             wall = time.perf_counter() - t0
-            del running[task]
-            row = {"task": task, "wall_s": wall, "total_steps": total_steps, "returncode": proc.returncode,
-                   "command": " ".join(cmd[1:]), "concurrency": conc, "log": os.path.join(logs, f"{task}.log"), "run_dir": out}
-            with open(row["log"]) as fh:  # a resumed sweep's wall holds only the rest of the protocol
-                resumed = [ln for ln in fh.read().splitlines()
-                           if "resumed from checkpoint" in ln or "already finished" in ln]
-            if resumed:
-                row["resumed"] = resumed
-                row["note"] = "resumed from a checkpoint of an earlier call: add that call's wall time"
-            if proc.returncode == 0:
-                try:
-                    c, r, steps, e = _sweep_timing(out, task)
-                    row.update({"compile_s": c, "run_s": r, "env_steps": steps, "eval_s": e})
-                    f = FULL_TOTAL_STEPS / total_steps
-                    row["projected_wall_s"] = wall + r * (f - 1.0)
-                    row["projected"] = total_steps != FULL_TOTAL_STEPS
-                    done.append(row)
-                except Exception as err:
-                    row["error"] = f"timing unreadable: {type(err).__name__}: {err}"
-            else:
-                with open(row["log"]) as fh:
-                    tail = fh.read()[-600:]
-                row["error"] = ("killed at max_seconds" if over else f"exit {proc.returncode}") + f": {tail}"
-            doc.set("table3_4", task, row)
-            print(f"table3_4: {task} finished in {wall:.0f} s (rc {proc.returncode})", flush=True)
+            del running[key]
+            row = _job_row(job, proc, wall, over, conc, total_steps, log_path)
+            if "error" not in row:
+                done.append((job, row))
+            if key in t34_keys and not any(k in t34_keys for k in running) and \
+                    not any(j["key"] in t34_keys for j in pending):
+                t34_end = time.perf_counter()
+            doc.set(job["section"], key, row)
+            print(f"table3_4: {key} finished in {wall:.0f} s (rc {proc.returncode})", flush=True)
     wall = time.perf_counter() - t_start
+    if t34_keys:
+        t34_done = [r for j, r in done if j["section"] == "table3_4"]
+        doc.set("table3_4", "_total", _table3_4_total(flags, t34_done, len(t34_keys), conc, total_steps,
+                                                      (t34_end or time.perf_counter()) - t_start, mps_on, root))
+    others = [r for j, r in done if j["section"] == "presets"]
+    if len(jobs) > len(t34_keys):
+        doc.set("presets", "_total", {"measured_wall_s": wall, "jobs_planned": len(jobs) - len(t34_keys),
+                                      "jobs_done": len(others), "concurrency": conc, "presets": flags["presets"],
+                                      "resumed_jobs": [r["task"] for r in others if r.get("resumed")],
+                                      "note": "wall of the whole invocation, Table 3.4's tasks included"})
+
+
+def _table3_4_total(flags, done, planned, conc, total_steps, wall, mps_on, root):
+    """Table 3.4's total: measured (all seven tasks, 1e6 steps, none resumed) or labelled a projection."""
     f = FULL_TOTAL_STEPS / total_steps
     resumed = [r["task"] for r in done if r.get("resumed")]
-    measured = (total_steps == FULL_TOTAL_STEPS and len(done) == len(tasks) and len(tasks) == len(envs.NAMES)
+    measured = (total_steps == FULL_TOTAL_STEPS and len(done) == planned and planned == len(envs.NAMES)
                 and not resumed)
     extra = sum(r["run_s"] for r in done) * (f - 1.0) / conc
-    total = {"measured_wall_s": wall, "tasks_planned": len(tasks), "tasks_done": len(done),
+    total = {"measured_wall_s": wall, "tasks_planned": planned, "tasks_done": len(done),
              "concurrency": conc, "total_steps": total_steps, "seeds": int(flags["seeds"]),
              "num_envs": int(flags["num_envs"]), "measured": measured, "mps": mps_on, "runs_dir": root,
              "resumed_tasks": resumed}
@@ -1510,7 +1587,7 @@ def _table3_4_loop(flags, doc, budget, tasks, conc, total_steps, root, logs, env
         total["projected"] = True
         total["projection"] = ("PROJECTED, not measured: measured wall + sum(run_s) x (1e6/total_steps - 1) / "
                                "concurrency + missing tasks x mean projected task wall / concurrency")
-    doc.set("table3_4", "_total", total)
+    return total
 
 
 def main(argv=None):

@@ -173,3 +173,22 @@ def test_raw_disable_variants_and_bad_name(tmp_path, capsys):
     bad = subprocess.run([sys.executable, "-m", "experiments.bench", "raw", "tasks=inverted_pendulum",
                           "disable=nope", f"out={out}/bad"], capture_output=True, text=True, timeout=300)
     assert bad.returncode == 2 and "bad disable='nope'" in bad.stderr
+
+
+def test_protocol_jobs_queue_table3_4_first_then_one_sweep_per_preset_task_and_group():
+    _, flags = bench.parse_flags(["table3_4", "tasks=swimmer,hopper", "presets=table3.4,fig3.6,fig4.2",
+                                  "total_steps=4096"])
+    jobs = bench.protocol_jobs(flags, "/r")
+    keys = [j["key"] for j in jobs]
+    assert keys == ["swimmer", "hopper",
+                    "fig3.6/swimmer/mmpo", "fig3.6/swimmer/trpo", "fig3.6/swimmer/ppo",
+                    "fig3.6/hopper/mmpo", "fig3.6/hopper/trpo", "fig3.6/hopper/ppo",
+                    "fig4.2/hopper/fppo"]  # fig4.2 has no swimmer
+    assert [j["section"] for j in jobs] == ["table3_4"] * 2 + ["presets"] * 7
+    last = jobs[-1]
+    assert last["out"] == os.path.join("/r", "fig4.2", "hopper__fppo")
+    assert {"preset=fig4.2", "env=hopper", "algo=fppo", f"out={last['out']}"} <= set(last["cmd"])
+    assert jobs[0]["out"] == os.path.join("/r", "swimmer") and "preset=table3.4" in jobs[0]["cmd"]
+    _, bad = bench.parse_flags(["table3_4", "presets=table3.4,fig9"])
+    with pytest.raises(SystemExit, match="fig9"):
+        bench.protocol_jobs(bad, "/r")
