@@ -393,6 +393,21 @@ def write_report(run_dir: str | list[str], out: str | None = None) -> list[str]:
         p = plot_metric(data, metric, os.path.join(out, "plots", fname), ylabel, title)
         if p:
             paths.append(p)
+    if len(dirs) > 1 or os.path.abspath(out) != os.path.abspath(dirs[0]):
+        paths += copy_configs(dirs, out)
+    return paths
+
+
+def copy_configs(dirs: list[str], out: str) -> list[str]:
+    """Each run directory's config.json (its command, static configuration and grid points) as
+    <out>/configs/<run dir name>.json, so a report written elsewhere names how every number was made."""
+    paths = []
+    for d in dirs:
+        with open(os.path.join(d, "config.json")) as f:
+            text = f.read()
+        p = os.path.join(out, "configs", os.path.basename(os.path.normpath(d)) + ".json")
+        files.atomic_write_text(p, text)
+        paths.append(p)
     return paths
 
 

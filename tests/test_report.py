@@ -90,6 +90,9 @@ def test_write_report_and_merge(tmp_path):
     norm = open(os.path.join(merged, "normalized.csv")).read().splitlines()
     assert norm[0] == "label,group,reacher,hopper,average_sampled,average_mean_action,thesis"
     assert os.path.exists(os.path.join(merged, "plots", "returns.png"))
+    for name, run in (("a", a), ("b", b)):  # the merge names how every number was made
+        with open(os.path.join(merged, "configs", f"{name}.json")) as f, open(os.path.join(run, "config.json")) as g:
+            assert json.load(f) == json.load(g)
 
 
 def test_curve_carries_returns_forward_and_drops_nan_seeds(tmp_path):
