@@ -46,7 +46,8 @@ GENERAL_KEYS = {
 INT_STATIC = ("num_envs", "steps_per_iter", "epochs", "minibatch_size", "total_steps", "cg_iters", "ls_steps",
               "value_epochs", "value_minibatch", "eval_episodes")
 BOOL_STATIC = ("normalize_obs", "scale_reward", "anneal")
-CHOICE_STATIC = {"mmpo_update": ("sequential", "simultaneous"), "divergence": ("kl", "alpha")}
+CHOICE_STATIC = {"mmpo_update": ("sequential", "simultaneous"), "divergence": ("kl", "alpha"),
+                 "action_bounds": ("clip", "simulator")}
 STATIC_KEYS = INT_STATIC + BOOL_STATIC + tuple(CHOICE_STATIC) + ("hidden", "episode_length")
 ALL_KEYS = tuple(GENERAL_KEYS) + STATIC_KEYS + HPARAM_NAMES
 # keys that do not change results: allowed to differ when a run directory is resumed

@@ -27,6 +27,9 @@ class ConfigError(ValueError):
     """A configuration value is invalid; the message names the value and the valid choices."""
 
 
+ACTION_BOUNDS = ("clip", "simulator")
+
+
 @dataclasses.dataclass(frozen=True)
 class StaticConfig:
     """Python values that fix shapes and loop lengths (changing one recompiles).
@@ -48,6 +51,11 @@ class StaticConfig:
       divergence: TRPO's constraint, "kl" or "alpha" (the f-constrained variant).
       anneal: PPO-clip's linear annealing of lr and clip range to 0 (thesis Sec. 3.4.3).
       episode_length: override of the task's time limit (None: SPEC section 8's).
+      action_bounds: how a sampled action meets the action bounds. "clip" (SPEC section 1): the env
+        gets clip(a, -1, 1), so its control cost sees the clipped action. "simulator": the env gets
+        the raw sample, the simulator clamps the controls to the actuators' ctrlrange (MJX, every
+        thesis task's actuators are ctrllimited) and the control cost sees the raw action, as in
+        gym's -v2 tasks under OpenAI baselines (the thesis' runs). Log-probs use the raw sample in both.
       eval_episodes: final-score episodes per seed (SPEC section 9: 20).
     """
 
@@ -70,6 +78,7 @@ class StaticConfig:
     anneal: bool = True
     episode_length: int | None = None
     eval_episodes: int = 20
+    action_bounds: str = "clip"
 
     @property
     def num_iterations(self) -> int:
@@ -222,6 +231,8 @@ def validate_static(cfg: StaticConfig) -> None:
         raise ConfigError(f"value_minibatch={cfg.value_minibatch} does not divide steps_per_iter={cfg.steps_per_iter}")
     if cfg.total_steps < cfg.steps_per_iter:
         raise ConfigError(f"total_steps={cfg.total_steps} is less than one iteration (steps_per_iter={cfg.steps_per_iter})")
+    if cfg.action_bounds not in ACTION_BOUNDS:
+        raise ConfigError(f"action_bounds={cfg.action_bounds!r}; valid choices: {', '.join(ACTION_BOUNDS)}")
     if cfg.mmpo_update not in ("sequential", "simultaneous"):
         raise ConfigError(f"mmpo_update={cfg.mmpo_update!r}; valid choices: sequential, simultaneous")
     if cfg.divergence not in ("kl", "alpha"):

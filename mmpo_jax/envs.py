@@ -254,7 +254,7 @@ class PointMassState:
 class PointMass(Env):
     """2-D point mass that must move to and stay at the origin (pure JAX, compiles in ms).
 
-    obs = pos [2]; action [2] in [-1, 1]; pos' = pos + speed * a; start pos ~ U(-1, 1)^2;
+    obs = pos [2]; action [2] in [-1, 1]; pos' = pos + speed * clip(a, -1, 1); start pos ~ U(-1, 1)^2;
     reward = -|pos'| - action_cost * |a|^2. No termination unless `terminate_distance` is set
     (then the episode terminates when |pos'| > terminate_distance). The optimal policy is
     a = clip(-pos / speed, -1, 1) (return ~ -5 over 50 steps; uniform random actions ~ -45).
@@ -276,7 +276,7 @@ class PointMass(Env):
         return PointMassState(pos=pos), pos
 
     def _step_inner(self, inner, action):
-        pos = inner.pos + self.speed * action
+        pos = inner.pos + self.speed * jnp.clip(action, -1.0, 1.0)  # a ctrllimited actuator
         dist = jnp.sqrt(jnp.sum(jnp.square(pos)) + 1e-12)
         reward = -dist - self.action_cost * jnp.sum(jnp.square(action))
         if self.terminate_distance is None:

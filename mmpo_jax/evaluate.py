@@ -19,14 +19,16 @@ from mmpo_jax.config import StaticConfig
 from mmpo_jax.networks import Networks, gaussian_sample, make_networks
 
 
-def run_episodes(env, act: Callable, key: jax.Array, num: int) -> jax.Array:
-    """Raw returns [num] of one episode per environment; act(obs [num, O], key) -> actions [num, A]."""
+def run_episodes(env, act: Callable, key: jax.Array, num: int, clip_actions: bool = True) -> jax.Array:
+    """Raw returns [num] of one episode per environment; act(obs [num, O], key) -> actions [num, A],
+    given to the env clipped to [-1, 1] (clip_actions) or raw (the simulator clamps them)."""
     k_reset, k_act = jax.random.split(key)
     state = jax.vmap(env.reset)(jax.random.split(k_reset, num))
 
     def step(carry, k):
         s, total, alive = carry
-        s, res = jax.vmap(env.step)(s, jnp.clip(act(s.obs, k), -1.0, 1.0))
+        a = act(s.obs, k)
+        s, res = jax.vmap(env.step)(s, jnp.clip(a, -1.0, 1.0) if clip_actions else a)
         total = total + jnp.where(alive, res.reward, 0.0)
         alive = alive & ~(res.terminated | res.truncated)
         return (s, total, alive), None
@@ -52,7 +54,7 @@ def make_evaluate(static: StaticConfig, env=None, nets: Networks | None = None) 
             sampled = gaussian_sample(k, mean, log_std)
             return jnp.concatenate([sampled[:n], mean[n:]], axis=0)  # first n sample, last n use the mean
 
-        returns = run_episodes(env, act, key, 2 * n)
+        returns = run_episodes(env, act, key, 2 * n, static.action_bounds == "clip")
         return {"sampled_return": jnp.mean(returns[:n]), "mean_action_return": jnp.mean(returns[n:]),
                 "sampled_return_std": jnp.std(returns[:n]), "mean_action_return_std": jnp.std(returns[n:])}
 

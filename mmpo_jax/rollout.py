@@ -23,7 +23,7 @@ class Transition(NamedTuple):
     """One step of N environments; stacked by the scan to [L, N, ...]."""
 
     obs: jax.Array            # [N, O] normalised observation the policy saw
-    action: jax.Array         # [N, A] unclipped sample (log-probs use it; the env got clip(a, -1, 1))
+    action: jax.Array         # [N, A] raw sample (log-probs use it; the env got clip(a, -1, 1) or a)
     log_prob: jax.Array       # [N] log pi_old(a|s)
     reward: jax.Array         # [N] raw environment reward
     scaled_reward: jax.Array  # [N] reward used for learning (scaled when static.scale_reward)
@@ -58,15 +58,19 @@ def _normalize(obs_rms: norm.RunningMeanStd, obs: jax.Array, enabled: bool) -> j
 
 def collect(env, nets: Networks, policy: PolicyParams, collector: Collector, key: jax.Array,
             gamma: jax.Array, length: int, normalize_obs: bool = True,
-            scale_reward: bool = True) -> tuple[Collector, Transition]:
-    """Run `length` steps of the N environments under `policy`; returns Transition [length, N]."""
+            scale_reward: bool = True, clip_actions: bool = True) -> tuple[Collector, Transition]:
+    """Run `length` steps of the N environments under `policy`; returns Transition [length, N].
+
+    clip_actions: the env gets clip(a, -1, 1) (StaticConfig.action_bounds "clip"), else the raw
+    sample ("simulator": the simulator clamps the controls, the control cost sees the raw action).
+    """
 
     def step(c: Collector, k: jax.Array) -> tuple[Collector, Transition]:
         obs_rms = norm.rms_update(c.obs_rms, c.env.obs) if normalize_obs else c.obs_rms
         obs = _normalize(obs_rms, c.env.obs, normalize_obs)
         mean, log_std = nets.policy(policy, obs)
         action = gaussian_sample(k, mean, log_std)
-        env_state, res = jax.vmap(env.step)(c.env, jnp.clip(action, -1.0, 1.0))
+        env_state, res = jax.vmap(env.step)(c.env, jnp.clip(action, -1.0, 1.0) if clip_actions else action)
         done = jnp.logical_or(res.terminated, res.truncated)
         if scale_reward:
             scaler, scaled = norm.reward_scaler_step(c.reward_scaler, res.reward, done, gamma)

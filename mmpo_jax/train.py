@@ -95,7 +95,8 @@ def make_trainer(static: StaticConfig, env=None, algorithm: base.Algorithm | Non
     def iteration(state: TrainState, hp: Hyperparams) -> tuple[TrainState, dict]:
         key, k_roll, k_upd = jax.random.split(state.key, 3)
         collector, traj = rollout.collect(env, nets, state.algo.policy, state.collector, k_roll, hp.gamma,
-                                          static.rollout_length, static.normalize_obs, static.scale_reward)
+                                          static.rollout_length, static.normalize_obs, static.scale_reward,
+                                          static.action_bounds == "clip")
         batch = make_batch(nets, state.algo, traj, hp)
         progress = state.iteration.astype(jnp.float32) / n_iter
         algo, info = algorithm.update(state.algo, batch, hp, k_upd, progress)

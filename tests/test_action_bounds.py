@@ -1,0 +1,74 @@
+"""StaticConfig.action_bounds: "clip" (the env gets clip(a, -1, 1)) vs "simulator" (the env gets the
+raw sample; the simulator clamps the controls, the control cost sees the raw action, as gym -v2)."""
+
+import warnings
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from mmpo_jax import envs, rollout
+from mmpo_jax.config import ConfigError, StaticConfig, validate_static
+from mmpo_jax.networks import make_networks
+from mmpo_jax.train import make_trainer
+
+
+def test_every_thesis_task_clamps_its_controls_to_the_policy_bounds():
+    """The "simulator" mode relies on MJX clamping ctrl to ctrlrange: every actuator of the seven
+    tasks is ctrllimited with range [-1, 1] (InvertedPendulum: brax maps [-1, 1] affinely onto its
+    range), so the physics of a raw action equals the physics of clip(a, -1, 1)."""
+    for name in envs.NAMES:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            sys = envs.make(name).brax_env.sys
+        assert np.all(np.asarray(sys.actuator_ctrllimited)), name
+        if name != "inverted_pendulum":
+            np.testing.assert_array_equal(np.asarray(sys.actuator_ctrlrange),
+                                          np.tile([-1.0, 1.0], (sys.nu, 1)), err_msg=name)
+
+
+def test_reacher_raw_action_same_physics_costlier_reward():
+    env = envs.make("reacher", episode_length=50)
+    keys = jax.random.split(jax.random.PRNGKey(0), 3)
+    a = jnp.asarray(np.random.default_rng(0).uniform(-3, 3, (10, 3, 2)), jnp.float32)
+
+    def run(actions):
+        def body(s, x):
+            s, r = jax.vmap(env.step)(s, x)
+            return s, (r.reward, s.inner.pipeline_state.q)
+        return jax.lax.scan(body, jax.vmap(env.reset)(keys), actions)[1]
+
+    run = jax.jit(run)
+    r_raw, q_raw = run(a)
+    r_clip, q_clip = run(jnp.clip(a, -1, 1))
+    np.testing.assert_allclose(q_raw, q_clip, atol=1e-5)  # MJX clamps ctrl to ctrlrange
+    extra = np.sum(np.square(a), -1) - np.sum(np.square(np.clip(a, -1, 1)), -1)  # brax: -|a|^2
+    np.testing.assert_allclose(r_clip - r_raw, extra, rtol=1e-4, atol=1e-4)
+    assert extra.max() > 1.0
+
+
+@pytest.mark.parametrize("clip", [True, False])
+def test_collect_passes_raw_or_clipped_actions(clip):
+    """point_mass clamps its motion like a ctrllimited actuator; its action cost sees what the env got."""
+    env = envs.make("point_mass")
+    nets = make_networks(2, 2)
+    policy, _ = nets.init(jax.random.PRNGKey(0))
+    policy = policy.replace(log_std=jnp.full((2,), 1.5))  # std 4.5: most samples leave [-1, 1]
+    col = rollout.init_collector(env, jax.random.PRNGKey(1), 8)
+    _, tr = rollout.collect(env, nets, policy, col, jax.random.PRNGKey(2), jnp.float32(0.99), 5,
+                            normalize_obs=False, scale_reward=False, clip_actions=clip)
+    a = np.asarray(tr.action)
+    assert np.mean(np.abs(a) > 1) > 0.5
+    seen = np.clip(a, -1, 1) if clip else a
+    pos = np.asarray(tr.next_obs)
+    np.testing.assert_allclose(np.asarray(tr.reward), -np.linalg.norm(pos, axis=-1) - 0.01 * np.sum(seen**2, -1),
+                               rtol=1e-5, atol=1e-5)
+
+
+def test_action_bounds_validated_and_threaded_to_training():
+    with pytest.raises(ConfigError, match="action_bounds='tanh'.*clip, simulator"):
+        validate_static(StaticConfig(action_bounds="tanh"))
+    tr = make_trainer(StaticConfig(task="point_mass", action_bounds="simulator", total_steps=256,
+                                   steps_per_iter=64, num_envs=4, minibatch_size=32, epochs=1))
+    assert tr.static.action_bounds == "simulator"
