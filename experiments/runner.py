@@ -250,7 +250,7 @@ def run_job(spec: SweepSpec, task: str, group, runs: range, ck_dir: str, progres
     states = jax.device_put(jax.jit(jax.vmap(trainer.init))(*jax.device_get((hps, keys))), sh)
     names = sorted(jax.eval_shape(lambda s, h: vrun(1)(s, h)[1], states, hps))
 
-    meta = {"task": task, "group": group.name, "algo": group.algo, "static": static.to_dict(),
+    meta = {"task": task, "group": group.name, "algo": group.algo, "static": static.identity(),
             "points": files.jsonable(group.points), "seeds": spec.seeds}
     if r != C * S:
         meta["runs"] = [runs.start, runs.stop]

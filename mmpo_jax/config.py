@@ -28,6 +28,8 @@ class ConfigError(ValueError):
 
 
 ACTION_BOUNDS = ("clip", "simulator")
+# StaticConfig fields added after runs were first checkpointed, with the value those runs implicitly had.
+ADDED_FIELDS = {"action_bounds": "clip"}
 
 
 @dataclasses.dataclass(frozen=True)
@@ -100,6 +102,11 @@ class StaticConfig:
         d = dataclasses.asdict(self)
         d["hidden"] = list(self.hidden)
         return d
+
+    def identity(self) -> dict[str, Any]:
+        """`to_dict()` without the fields added later that still hold the value earlier runs had
+        (`ADDED_FIELDS`): what a checkpoint stores and compares, so older checkpoints still resume."""
+        return {k: v for k, v in self.to_dict().items() if not (k in ADDED_FIELDS and v == ADDED_FIELDS[k])}
 
 
 @flax.struct.dataclass

@@ -72,3 +72,10 @@ def test_action_bounds_validated_and_threaded_to_training():
     tr = make_trainer(StaticConfig(task="point_mass", action_bounds="simulator", total_steps=256,
                                    steps_per_iter=64, num_envs=4, minibatch_size=32, epochs=1))
     assert tr.static.action_bounds == "simulator"
+
+
+def test_checkpoint_identity_leaves_out_added_fields_at_their_old_value():
+    """Runs checkpointed before action_bounds existed still resume; a 'simulator' run is told apart."""
+    old = StaticConfig().identity()
+    assert "action_bounds" not in old and old["algo"] == "mmpo"
+    assert StaticConfig(action_bounds="simulator").identity()["action_bounds"] == "simulator"
