@@ -607,6 +607,12 @@ def _f(x, fmt):
     return "" if x is None else format(x, fmt)
 
 
+def _sweep_cells(r):
+    """The markdown cells total_steps | wall s | compile s | run s | eval s of one sweep job's row."""
+    return (f"{r.get('total_steps', '')} | {_f(r.get('wall_s'), '.1f')} | {_f(r.get('compile_s'), '.1f')} | "
+            f"{_f(r.get('run_s'), '.1f')} | {_f(r.get('eval_s'), '.1f')}")
+
+
 def throughput_markdown(doc):
     """The results file as markdown tables, one per section present."""
     out = [f"# Throughput on {doc['device']} (jax {doc['jax_version']}, {doc['date']})\n"]
@@ -645,9 +651,8 @@ def throughput_markdown(doc):
         for task, r in t34.items():
             if task == "_total":
                 continue
-            out.append(f"| {task} | {r.get('total_steps', '')} | {_f(r.get('wall_s'), '.1f')} | "
-                       f"{_f(r.get('compile_s'), '.1f')} | {_f(r.get('run_s'), '.1f')} | {_f(r.get('eval_s'), '.1f')} | "
-                       f"{_f(r.get('projected_wall_s'), '.1f')} | {(r.get('error') or '')[:80]} |")
+            out.append(f"| {task} | {_sweep_cells(r)} | {_f(r.get('projected_wall_s'), '.1f')} | "
+                       f"{(r.get('error') or '')[:80]} |")
         tot = t34.get("_total")
         if tot:
             kind = "MEASURED" if tot.get("measured") else "PROJECTED (not measured)"
@@ -664,9 +669,7 @@ def throughput_markdown(doc):
             if key == "_total":
                 continue
             note = r.get("error") or ("resumed" if r.get("resumed") else "")
-            out.append(f"| {key} | {r.get('total_steps', '')} | {_f(r.get('wall_s'), '.1f')} | "
-                       f"{_f(r.get('compile_s'), '.1f')} | {_f(r.get('run_s'), '.1f')} | {_f(r.get('eval_s'), '.1f')} | "
-                       f"{note[:80]} |")
+            out.append(f"| {key} | {_sweep_cells(r)} | {note[:80]} |")
     return "\n".join(out) + "\n"
 
 
