@@ -24,7 +24,9 @@ Modes
 - `brax_ppo`: brax's own PPO trainer (`brax.training.agents.ppo.train`, its standard halfcheetah
   configuration) and this library's `ppo` at the same sizes (`ours_ppo_same_config`): training
   env steps/s with compile and evaluation excluded (issue 6 target: ours >= 2 x brax).
-  `ppo_sides=brax,ours` picks and orders the two; `ours_ppo` is the mode of `ours` alone.
+  `ppo_sides=brax,ours` picks and orders the two; `ours_ppo` is the mode of `ours` alone. Side
+  `brax_own` is brax's trainer on brax's env with brax's own solver settings unchanged (section
+  `brax_ppo_brax_solver`); `brax` gets the same `ls_iterations` as ours (same physics).
 - `table3_4`: the Table 3.4 protocol end to end (compile included), one
   `python -m experiments.sweep preset=table3.4 env=<task>` subprocess per task, `concurrency` at a
   time on one device; with total_steps < 1e6 the full-protocol time is *projected* (labelled so).
@@ -525,7 +527,7 @@ def solver_table(rows):
 
 # =========================================================================== results file (new modes)
 
-SECTIONS = ("train", "brax_ppo", "ours_ppo_same_config", "table3_4", "presets")
+SECTIONS = ("train", "brax_ppo", "brax_ppo_brax_solver", "ours_ppo_same_config", "table3_4", "presets")
 
 
 def _jsonable(x):
@@ -629,8 +631,8 @@ def throughput_markdown(doc):
                        f"{_f(r.get('ratio'), '.2f')} | {_f(r.get('step_latency_ms'), '.2f')} | "
                        f"{_f(r.get('compile_s'), '.1f')} | {_f(r.get('raw_compile_s'), '.1f')} | "
                        f"{(r.get('error') or '')[:80]} |")
-    ppo = [("brax_ppo", t, r) for t, r in doc.get("brax_ppo", {}).items()]
-    ppo += [("ours_ppo_same_config", t, r) for t, r in doc.get("ours_ppo_same_config", {}).items()]
+    ppo = [(sec, t, r) for sec in ("brax_ppo", "brax_ppo_brax_solver", "ours_ppo_same_config")
+           for t, r in doc.get(sec, {}).items()]
     if ppo:
         out += ["", "## PPO at brax's halfcheetah sizes (training env steps/s, compile and evaluation excluded)",
                 "", "| trainer | task | envs | steps/s | compile s | to first eval / first chunk s | note |",
@@ -641,8 +643,11 @@ def throughput_markdown(doc):
                        f"{_f(r.get('compile_s'), '.1f')} | {_f(first, '.1f')} | {(r.get('error') or '')[:80]} |")
         b = doc.get("brax_ppo", {}).get("halfcheetah", {}).get("sps")
         o = doc.get("ours_ppo_same_config", {}).get("halfcheetah", {}).get("sps")
+        bo = doc.get("brax_ppo_brax_solver", {}).get("halfcheetah", {}).get("sps")
         if b and o:
-            out.append(f"\nours / brax on halfcheetah: {o / b:.2f} (target >= 2)")
+            out.append(f"\nours / brax on halfcheetah, same solver settings: {o / b:.2f} (target >= 2)")
+        if bo and o:
+            out.append(f"\nours / brax with brax's own solver settings on halfcheetah: {o / bo:.2f} (target >= 2)")
     t34 = doc.get("table3_4", {})
     if t34:
         out += ["", "## table3_4: the Table 3.4 protocol end to end (subprocesses, compile included)", "",
@@ -1255,14 +1260,16 @@ def ours_ppo_static(flags, task):
                         normalize_obs=True, scale_reward=False, total_steps=max(t * iters * 10, t))
 
 
-def bench_brax_ppo(flags, task):
+def bench_brax_ppo(flags, task, own_solver=False):
+    """brax's PPO trainer on brax's env; `own_solver`: brax's solver settings unchanged, else the
+    bench's `ls_iterations` (the same physics as our side)."""
     from brax import envs as brax_envs
     from brax.training.agents.ppo import train as brax_ppo_train
 
     cfg = brax_ppo_config(flags)
     row = {"config": dict(cfg), "num_envs": cfg["num_envs"],
            "shim_installed": ensure_device_put_replicated()}
-    ls = _single_ls(flags)
+    ls = None if own_solver else _single_ls(flags)
     calls = []
     try:
         with warnings.catch_warnings():
@@ -1330,18 +1337,25 @@ def bench_ours_ppo(flags, task):
     return row
 
 
+PPO_SECTIONS = {"brax": "brax_ppo", "brax_own": "brax_ppo_brax_solver", "ours": "ours_ppo_same_config"}
+
+
 def run_ppo(flags, doc, budget, sides=None):
     task = flags["ppo_task"]
     sides = sides or [s for s in flags["ppo_sides"].split(",") if s]
+    bad = [s for s in sides if s not in PPO_SECTIONS]
+    if bad:
+        raise SystemExit(f"bad ppo_sides={flags['ppo_sides']!r}; valid choices: {', '.join(PPO_SECTIONS)}")
     for side in sides:
-        section = {"brax": "brax_ppo", "ours": "ours_ppo_same_config"}[side]
+        section = PPO_SECTIONS[side]
         if not budget.allows(section):
             print(f"max_seconds: {section} {task} not started", flush=True)
             doc.note(f"{section} {task} skipped by max_seconds at {budget.elapsed():.0f} s")
             continue
         budget.begin(section, f"{section} {task}")
         before = background_compiles()
-        row = bench_brax_ppo(flags, task) if side == "brax" else bench_ours_ppo(flags, task)
+        row = (bench_ours_ppo(flags, task) if side == "ours"
+               else bench_brax_ppo(flags, task, own_solver=side == "brax_own"))
         row["background_compiles"] = [before, background_compiles()]  # train compiles running beside it
         budget.end()
         doc.set(section, task, row)

@@ -59,7 +59,7 @@ def _pendulum_run(algo, **hp_kw):
     return None, hp, _pendulum_train(algo)(hp.as_arrays(), jax.random.PRNGKey(0))
 
 
-@pytest.mark.parametrize("algo", ["fppo", "ppo", "ppo_kl"])
+@pytest.mark.parametrize("algo", ["fppo"])  # ppo / ppo_kl share its loop; each learns point_mass above
 def test_other_algorithms_run_on_mjx_pendulum_with_one_env(algo):
     state, m = _pendulum_train(algo, num_envs=1, iterations=3, steps_per_iter=256)(
         config.default_hparams(algo).as_arrays(), jax.random.PRNGKey(0))
