@@ -728,9 +728,19 @@ class GpuTurn:
         while self._count() < self.n and time.time() - t0 < self.wait_s:
             time.sleep(0.2)
 
+    def _earlier_done(self):
+        names = set(os.listdir(self.sync))
+        return all(f"timed-{j}" in names or f"exited-{j}" in names for j in range(self.index))
+
     def __enter__(self):
+        """Turns go in child order (child i after children 0..i-1 have timed or exited, at most
+        wait_s), so the order of `tasks=` is the order of the timings: put the cheap tasks first
+        and one slow task cannot hold the device while the others wait to the limit."""
         import fcntl
 
+        t0 = time.time()
+        while not self._earlier_done() and time.time() - t0 < self.wait_s:
+            time.sleep(0.2)
         self._lock_file = open(os.path.join(self.sync, "device.lock"), "w")
         fcntl.flock(self._lock_file, fcntl.LOCK_EX)
         return self
@@ -738,6 +748,7 @@ class GpuTurn:
     def __exit__(self, *exc):
         import fcntl
 
+        self._mark("timed")
         fcntl.flock(self._lock_file, fcntl.LOCK_UN)
         self._lock_file.close()
         return False
@@ -1056,7 +1067,9 @@ def measure_train_task(flags, row, prep):
     """Time the prepared programs of one task into `row` (raw first, then the training loop)."""
     repeats = row["repeats"]
     try:
+        t0 = time.perf_counter()
         raw = measure_raw(prep["raw"], repeats)
+        print(f"  raw measured in {time.perf_counter() - t0:.1f} s; timing the training chunk", flush=True)
         row.update({"raw_sps": raw["sps"], "step_latency_ms": raw["step_latency_ms"],
                     "raw_compile_s": raw["compile_s"], "raw_first_call_s": raw["first_call_s"],
                     "raw_steady_s": raw["steady_s"], "raw_finite": raw["finite"]})

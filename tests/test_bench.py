@@ -132,7 +132,9 @@ def test_procs_children_compile_together_and_time_alone(tmp_path):
         assert a1 <= b0  # no two measurements on the device at once
     (sync,) = [p for p in os.listdir(out) if p.startswith(".procs-")]
     marks = os.listdir(os.path.join(out, sync))
-    assert {"compiled-0", "compiled-1", "exited-0", "exited-1"} <= set(marks)
+    assert {"compiled-0", "compiled-1", "timed-0", "timed-1", "exited-0", "exited-1"} <= set(marks)
+    # turns go in child order (rows merge child by child): child 0 timed everything before child 1
+    assert max(r["device_window"][1] for r in rows[:2]) <= min(r["device_window"][0] for r in rows[2:])
 
 
 def test_table3_4_mode_runs_a_sweep_and_flags_a_resumed_one(tmp_path):
