@@ -722,11 +722,14 @@ class GpuTurn:
         names = os.listdir(self.sync)
         return len({n.split("-", 1)[1] for n in names if n.startswith(("compiled-", "exited-"))})
 
+    def _wait_until(self, ready):
+        t0 = time.time()
+        while not ready() and time.time() - t0 < self.wait_s:
+            time.sleep(0.2)
+
     def compiled(self):
         self._mark("compiled")
-        t0 = time.time()
-        while self._count() < self.n and time.time() - t0 < self.wait_s:
-            time.sleep(0.2)
+        self._wait_until(lambda: self._count() >= self.n)
 
     def _earlier_done(self):
         names = set(os.listdir(self.sync))
@@ -738,9 +741,7 @@ class GpuTurn:
         and one slow task cannot hold the device while the others wait to the limit."""
         import fcntl
 
-        t0 = time.time()
-        while not self._earlier_done() and time.time() - t0 < self.wait_s:
-            time.sleep(0.2)
+        self._wait_until(self._earlier_done)
         self._lock_file = open(os.path.join(self.sync, "device.lock"), "w")
         fcntl.flock(self._lock_file, fcntl.LOCK_EX)
         return self

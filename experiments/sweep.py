@@ -47,7 +47,7 @@ INT_STATIC = ("num_envs", "steps_per_iter", "epochs", "minibatch_size", "total_s
               "value_epochs", "value_minibatch", "eval_episodes")
 BOOL_STATIC = ("normalize_obs", "scale_reward", "anneal")
 CHOICE_STATIC = {"mmpo_update": ("sequential", "simultaneous"), "divergence": ("kl", "alpha"),
-                 "action_bounds": ("clip", "simulator")}
+                 "action_bounds": config.ACTION_BOUNDS}
 STATIC_KEYS = INT_STATIC + BOOL_STATIC + tuple(CHOICE_STATIC) + ("hidden", "episode_length")
 ALL_KEYS = tuple(GENERAL_KEYS) + STATIC_KEYS + HPARAM_NAMES
 # keys that do not change results: allowed to differ when a run directory is resumed

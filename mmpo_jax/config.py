@@ -83,6 +83,11 @@ class StaticConfig:
     action_bounds: str = "clip"
 
     @property
+    def clip_actions(self) -> bool:
+        """The env gets clip(a, -1, 1) (action_bounds "clip"), else the raw sample."""
+        return self.action_bounds == "clip"
+
+    @property
     def num_iterations(self) -> int:
         return self.total_steps // self.steps_per_iter
 

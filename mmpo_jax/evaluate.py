@@ -15,6 +15,7 @@ import jax
 import jax.numpy as jnp
 
 from mmpo_jax import envs, normalization
+from mmpo_jax.rollout import env_action
 from mmpo_jax.config import StaticConfig
 from mmpo_jax.networks import Networks, gaussian_sample, make_networks
 
@@ -27,8 +28,7 @@ def run_episodes(env, act: Callable, key: jax.Array, num: int, clip_actions: boo
 
     def step(carry, k):
         s, total, alive = carry
-        a = act(s.obs, k)
-        s, res = jax.vmap(env.step)(s, jnp.clip(a, -1.0, 1.0) if clip_actions else a)
+        s, res = jax.vmap(env.step)(s, env_action(act(s.obs, k), clip_actions))
         total = total + jnp.where(alive, res.reward, 0.0)
         alive = alive & ~(res.terminated | res.truncated)
         return (s, total, alive), None
@@ -54,7 +54,7 @@ def make_evaluate(static: StaticConfig, env=None, nets: Networks | None = None) 
             sampled = gaussian_sample(k, mean, log_std)
             return jnp.concatenate([sampled[:n], mean[n:]], axis=0)  # first n sample, last n use the mean
 
-        returns = run_episodes(env, act, key, 2 * n, static.action_bounds == "clip")
+        returns = run_episodes(env, act, key, 2 * n, static.clip_actions)
         return {"sampled_return": jnp.mean(returns[:n]), "mean_action_return": jnp.mean(returns[n:]),
                 "sampled_return_std": jnp.std(returns[:n]), "mean_action_return_std": jnp.std(returns[n:])}
 

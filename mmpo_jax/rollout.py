@@ -56,6 +56,11 @@ def _normalize(obs_rms: norm.RunningMeanStd, obs: jax.Array, enabled: bool) -> j
     return norm.rms_normalize(obs_rms, obs) if enabled else obs
 
 
+def env_action(action: jax.Array, clip_actions: bool) -> jax.Array:
+    """What the env gets for a policy sample [..., A]: clip(a, -1, 1), or the raw sample."""
+    return jnp.clip(action, -1.0, 1.0) if clip_actions else action
+
+
 def collect(env, nets: Networks, policy: PolicyParams, collector: Collector, key: jax.Array,
             gamma: jax.Array, length: int, normalize_obs: bool = True,
             scale_reward: bool = True, clip_actions: bool = True) -> tuple[Collector, Transition]:
@@ -70,7 +75,7 @@ def collect(env, nets: Networks, policy: PolicyParams, collector: Collector, key
         obs = _normalize(obs_rms, c.env.obs, normalize_obs)
         mean, log_std = nets.policy(policy, obs)
         action = gaussian_sample(k, mean, log_std)
-        env_state, res = jax.vmap(env.step)(c.env, jnp.clip(action, -1.0, 1.0) if clip_actions else action)
+        env_state, res = jax.vmap(env.step)(c.env, env_action(action, clip_actions))
         done = jnp.logical_or(res.terminated, res.truncated)
         if scale_reward:
             scaler, scaled = norm.reward_scaler_step(c.reward_scaler, res.reward, done, gamma)

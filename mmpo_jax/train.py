@@ -96,7 +96,7 @@ def make_trainer(static: StaticConfig, env=None, algorithm: base.Algorithm | Non
         key, k_roll, k_upd = jax.random.split(state.key, 3)
         collector, traj = rollout.collect(env, nets, state.algo.policy, state.collector, k_roll, hp.gamma,
                                           static.rollout_length, static.normalize_obs, static.scale_reward,
-                                          static.action_bounds == "clip")
+                                          static.clip_actions)
         batch = make_batch(nets, state.algo, traj, hp)
         progress = state.iteration.astype(jnp.float32) / n_iter
         algo, info = algorithm.update(state.algo, batch, hp, k_upd, progress)
