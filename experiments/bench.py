@@ -1078,6 +1078,7 @@ def measure_train_task(flags, row, prep):
             row.update(measure_inner_raw(prep["inner"], repeats))
             row["auto_reset_cost"] = 1.0 - raw["sps"] / row["inner_sps"]
         tr = measure_training(prep["train"], repeats)
+        print(f"  training chunk: first call {tr['first_call_s']:.1f} s, best {tr['best_s']:.2f} s", flush=True)
         n = row["iterations"]
         row.update({"train_sps": tr["sps"], "compile_s": tr["compile_s"], "lower_s": tr["lower_s"],
                     "init_s": tr["init_s"], "train_first_call_s": tr["first_call_s"],
