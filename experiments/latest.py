@@ -1,0 +1,239 @@
+"""Merge benchmark folders of one card into `benchmarks/latest.json` (+ a dated copy latest-<card>-<date>.json and .md).
+
+    python -m experiments.latest benchmarks/nvidia-h100-2026-12-14-call1 benchmarks/... [out=benchmarks]
+        [device="NVIDIA H100 80GB HBM3"]
+
+The GPU calls of a session each write a folder (`experiments.bench` output: `<card>-throughput.json`
+from the train / brax_ppo / table3_4 modes, `<card>-<date>.json` from the raw mode). This gathers,
+for one card, the newest error-free entry of every task and section into the schema issue 6 asks
+for:
+
+    device, date, jax_version, sources
+    tasks.<task>: batch, raw_sps, train_sps, ratio, compile_s, step_latency_ms (+ first-call times)
+    raw.<task>.<batch>: sps, step_latency_ms, compile_s (the raw table at the library's defaults)
+    brax_ppo.halfcheetah.sps            brax's PPO trainer, brax's own solver settings
+    brax_ppo_ls8.halfcheetah.sps        brax's PPO trainer, this library's ls_iterations=8 on its env
+    ours_ppo_same_config.halfcheetah.sps
+    table3_4_wall_s (+ table3_4: the bench's total row, measured or labelled a projection)
+    missing: the required keys no source had (never filled in by hand)
+
+Files from different cards are never mixed: several cards among the sources is an error unless
+`device=` picks one. Writes are atomic (tmp file + rename).
+"""
+
+from __future__ import annotations
+
+import datetime
+import glob
+import json
+import os
+import re
+import sys
+
+REQUIRED_TASK_KEYS = ("raw_sps", "train_sps", "batch", "compile_s", "step_latency_ms")
+TASK_KEYS = REQUIRED_TASK_KEYS + ("ratio", "raw_compile_s", "raw_first_call_s", "train_first_call_s",
+                                  "train_s_per_iteration", "num_envs", "runs", "algo", "measured_at")
+PPO_SECTIONS = {"brax_ppo_brax_solver": "brax_ppo", "brax_ppo": "brax_ppo_ls8",
+                "ours_ppo_same_config": "ours_ppo_same_config"}
+SEVEN = ("inverted_pendulum", "inverted_double_pendulum", "reacher", "swimmer", "hopper", "walker2d",
+         "halfcheetah")
+
+
+def card_slug(device: str) -> str:
+    return re.sub(r"[^a-z0-9]+", "-", device.lower()).strip("-")
+
+
+def load_sources(paths):
+    """[(path, doc)] of every readable bench JSON under `paths` (folders or files); latest.json and
+    files this module wrote are skipped (they are derived)."""
+    files = []
+    for p in paths:
+        if os.path.isdir(p):
+            files += sorted(glob.glob(os.path.join(p, "**", "*.json"), recursive=True))
+        elif os.path.isfile(p):
+            files.append(p)
+        else:
+            raise SystemExit(f"no such benchmark folder or file: {p!r}")
+    docs = []
+    for f in files:
+        if os.path.basename(f) == "latest.json":
+            continue
+        try:
+            with open(f) as fh:
+                doc = json.load(fh)
+        except (OSError, ValueError) as err:
+            raise SystemExit(f"unreadable benchmark file {f!r}: {err}")
+        if isinstance(doc, dict) and not doc.get("collected_by"):
+            docs.append((f, doc))
+    return docs
+
+
+def device_of(doc) -> str | None:
+    if "device" in doc:
+        return doc["device"]
+    return (doc.get("env") or {}).get("device_kind")
+
+
+def _newer(entry, old):
+    return old is None or str(entry.get("measured_at", "")) >= str(old.get("measured_at", ""))
+
+
+def _raw_default(row) -> bool:
+    """A raw row at the library's defaults: envs' line search, brax's solver iterations, nothing off."""
+    from_default = row.get("solver_iterations") is None and row.get("disable", "none") == "none"
+    return from_default and row.get("ls_iterations") in (8, None) and "error" not in row
+
+
+def collect(docs, device=None):
+    """The latest.json dict from [(path, doc)] of one card (see the module docstring)."""
+    cards = sorted({device_of(d) for _, d in docs if device_of(d)})
+    if device is not None:
+        if device not in cards:
+            raise SystemExit(f"device={device!r} is in none of the sources; they hold: {', '.join(cards)}")
+        cards = [device]
+    if len(cards) != 1:
+        raise SystemExit(f"sources hold {len(cards)} cards ({', '.join(cards) or 'none'}); pick one with device=")
+    card = cards[0]
+    docs = [(p, d) for p, d in docs if device_of(d) == card]
+    out = {"device": card, "collected_by": "experiments.latest", "sources": [p for p, _ in docs],
+           "tasks": {}, "raw": {}}
+    jax_versions, dates = set(), set()
+    for path, doc in docs:
+        env = doc.get("env") or {}
+        jax_versions.add(doc.get("jax_version") or env.get("jax"))
+        if doc.get("date"):
+            dates.add(doc["date"])
+        if doc.get("mode") == "raw":
+            for row in doc.get("results", []):
+                if _raw_default(row):
+                    entry = {"sps": row["steps_per_s"], "step_latency_ms": row["step_latency_ms"],
+                             "compile_s": row.get("compile_s_est"), "first_call_s": row.get("first_call_s"),
+                             "source": path}
+                    out["raw"].setdefault(row["task"], {})[str(row["batch"])] = entry
+            continue
+        for task, row in (doc.get("train") or {}).items():
+            if "error" in row or "train_sps" not in row:
+                continue
+            entry = {k: row[k] for k in TASK_KEYS if k in row}
+            if _newer(entry, out["tasks"].get(task)):
+                out["tasks"][task] = dict(entry, source=path)
+        for section, name in PPO_SECTIONS.items():
+            for task, row in (doc.get(section) or {}).items():
+                if "sps" in row and _newer(row, out.get(name, {}).get(task)):
+                    keep = {k: row[k] for k in ("sps", "compile_s", "num_envs", "opt", "measured_at") if k in row}
+                    out.setdefault(name, {})[task] = dict(keep, source=path)
+        total = (doc.get("table3_4") or {}).get("_total")
+        if total and _newer(total, out.get("table3_4")):
+            out["table3_4"] = dict(total, source=path)
+    out["jax_version"] = ", ".join(sorted(v for v in jax_versions if v))
+    out["date"] = max(dates) if dates else datetime.date.today().isoformat()
+    if "table3_4" in out and "table3_4_wall_s" in out["table3_4"]:
+        out["table3_4_wall_s"] = out["table3_4"]["table3_4_wall_s"]
+        out["table3_4_wall_s_measured"] = bool(out["table3_4"].get("measured"))
+    b, o = out.get("brax_ppo", {}).get("halfcheetah"), out.get("ours_ppo_same_config", {}).get("halfcheetah")
+    if b and o:
+        out["ppo_speedup_vs_brax"] = o["sps"] / b["sps"]
+    out["missing"] = missing_keys(out)
+    return out
+
+
+def missing_keys(out):
+    """Required keys (issue 6) that the collected sources did not provide."""
+    miss = []
+    for t in SEVEN:
+        lack = [k for k in REQUIRED_TASK_KEYS if k not in out["tasks"].get(t, {})]
+        miss += [f"tasks.{t}"] if len(lack) == len(REQUIRED_TASK_KEYS) else [f"tasks.{t}.{k}" for k in lack]
+    miss += [f"raw.{t}.{b}" for t in SEVEN for b in ("1", "4096") if b not in out["raw"].get(t, {})]
+    for name in ("brax_ppo", "ours_ppo_same_config"):
+        if "halfcheetah" not in out.get(name, {}):
+            miss.append(f"{name}.halfcheetah.sps")
+    if "table3_4_wall_s" not in out:
+        miss.append("table3_4_wall_s")
+    return miss
+
+
+def _cell(x, fmt):
+    return "" if x is None else format(x, fmt)
+
+
+def markdown(out):
+    """Short tables of the collected figures."""
+    lines = [f"# Benchmarks on {out['device']} (jax {out['jax_version']}, {out['date']})", "",
+             "Training vs raw MJX stepping (same batch of environments, same card):", "",
+             "| task | batch | raw steps/s | train steps/s | ratio | ms/step | train compile s |",
+             "|---|---:|---:|---:|---:|---:|---:|"]
+    for t in SEVEN:
+        r = out["tasks"].get(t)
+        if r:
+            lines.append(f"| {t} | {r.get('batch', '')} | {_cell(r.get('raw_sps'), ',.0f')} | "
+                         f"{_cell(r.get('train_sps'), ',.0f')} | {_cell(r.get('ratio'), '.2f')} | "
+                         f"{_cell(r.get('step_latency_ms'), '.2f')} | {_cell(r.get('compile_s'), '.1f')} |")
+        else:
+            lines.append(f"| {t} | not measured | | | | | |")
+    lines += ["", "Raw stepping at the library's defaults (random actions, `lax.scan` of vmapped step):", "",
+              "| task | batch | steps/s | ms/step | compile s |", "|---|---:|---:|---:|---:|"]
+    for t in SEVEN:
+        for bs, r in sorted(out["raw"].get(t, {}).items(), key=lambda kv: int(kv[0])):
+            lines.append(f"| {t} | {bs} | {r['sps']:,.0f} | {r['step_latency_ms']:.2f} | {_cell(r['compile_s'], '.1f')} |")
+    lines += ["", "PPO on halfcheetah, brax's standard configuration (training env steps/s):", ""]
+    for name, what in (("brax_ppo", "brax's PPO trainer, brax's solver settings"),
+                       ("brax_ppo_ls8", "brax's PPO trainer, ls_iterations=8"),
+                       ("ours_ppo_same_config", "this library's PPO")):
+        r = out.get(name, {}).get("halfcheetah")
+        lines.append(f"- {what}: " + (f"{r['sps']:,.0f} (compile {_cell(r.get('compile_s'), '.1f')} s)"
+                                      if r else "not measured"))
+    if "ppo_speedup_vs_brax" in out:
+        lines.append(f"- ratio ours / brax: {out['ppo_speedup_vs_brax']:.2f}")
+    t34 = out.get("table3_4")
+    lines += ["", "Table 3.4 protocol wall time: " + (
+        f"{out['table3_4_wall_s']:.0f} s ({'measured' if out.get('table3_4_wall_s_measured') else 'PROJECTED'})"
+        if "table3_4_wall_s" in out else "not measured") + (f"; {t34.get('note')}" if t34 and t34.get("note") else "")]
+    lines += ["", "Missing: " + (", ".join(out["missing"]) if out["missing"] else "nothing"), ""]
+    return "\n".join(lines)
+
+
+def _write(path, text):
+    with open(path + ".tmp", "w") as f:
+        f.write(text)
+    os.replace(path + ".tmp", path)
+
+
+def write(out, folder):
+    """latest.json, latest-<card>-<date>.json and .md in `folder`; returns the three paths."""
+    os.makedirs(folder, exist_ok=True)
+    text = json.dumps(out, indent=1, allow_nan=False)
+    stem = os.path.join(folder, f"latest-{card_slug(out['device'])}-{out['date']}")
+    paths = (os.path.join(folder, "latest.json"), stem + ".json", stem + ".md")
+    _write(paths[0], text)
+    _write(paths[1], text)
+    _write(paths[2], markdown(out))
+    return paths
+
+
+def main(argv=None):
+    args = list(sys.argv[1:] if argv is None else argv)
+    opts = dict(a.split("=", 1) for a in args if "=" in a and not os.path.exists(a))
+    bad = sorted(set(opts) - {"out", "device"})
+    if bad:
+        raise SystemExit(f"unknown option(s) {', '.join(bad)}; valid: out=, device=")
+    sources = [a for a in args if a.split("=", 1)[0] not in opts]
+    if not sources:
+        raise SystemExit("give one or more benchmark folders or files")
+    out = collect(load_sources(sources), opts.get("device"))
+    paths = write(out, opts.get("out", "benchmarks"))
+    print(markdown(out))
+    print("wrote " + ", ".join(paths))
+
+
+def cli():
+    try:
+        main()
+    except SystemExit as stop:
+        if isinstance(stop.code, str):
+            print(f"error: {stop.code}", file=sys.stderr)
+            sys.exit(2)
+        raise
+
+
+if __name__ == "__main__":
+    cli()

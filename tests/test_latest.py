@@ -1,0 +1,110 @@
+"""experiments.latest: merging benchmark folders of one card into latest.json (pure, synthetic files)."""
+
+import json
+import os
+import re
+import subprocess
+import sys
+
+import pytest
+
+from experiments import latest
+
+H100 = "NVIDIA H100 80GB HBM3"
+
+
+def _raw_doc(card, rows):
+    return {"mode": "raw", "flags": {}, "env": {"device_kind": card, "jax": "0.11.2"}, "results": rows}
+
+
+def _raw_row(task, batch, sps, **over):
+    return {"task": task, "batch": batch, "ls_iterations": 8, "solver_iterations": None, "disable": "none",
+            "steps_per_s": sps, "step_latency_ms": batch * 1e3 / sps, "compile_s_est": 20.0,
+            "first_call_s": 0.3, **over}
+
+
+def _train_row(raw, train, when, **over):
+    return {"batch": 192, "raw_sps": raw, "train_sps": train, "ratio": train / raw, "compile_s": 30.0,
+            "step_latency_ms": 5.0, "measured_at": when, **over}
+
+
+def _throughput_doc(card, **sections):
+    return {"device": card, "date": "2026-12-14", "jax_version": "0.11.2", "env": {}, "invocations": [],
+            **sections}
+
+
+def _write(folder, name, doc):
+    os.makedirs(folder, exist_ok=True)
+    with open(os.path.join(folder, name), "w") as f:
+        json.dump(doc, f)
+
+
+def test_collect_takes_newest_error_free_entries_and_lists_what_is_missing():
+    docs = [
+        ("a.json", _raw_doc(H100, [_raw_row("hopper", 1, 200.0), _raw_row("hopper", 4096, 4e5),
+                                   _raw_row("hopper", 4096, 9e5, ls_iterations=50),  # not the default
+                                   {"task": "swimmer", "batch": 1, "error": "boom"}])),
+        ("b.json", _throughput_doc(H100, train={
+            "hopper": _train_row(1000.0, 900.0, "2026-12-14T01:00:00"),
+            "swimmer": {"error": "not compiled"}})),
+        ("c.json", _throughput_doc(H100, train={"hopper": _train_row(1000.0, 800.0, "2026-12-14T02:00:00")},
+                                   brax_ppo_brax_solver={"halfcheetah": {"sps": 50.0}},
+                                   ours_ppo_same_config={"halfcheetah": {"sps": 150.0}})),
+    ]
+    out = latest.collect(docs)
+    assert out["device"] == H100 and out["jax_version"] == "0.11.2"
+    hop = out["tasks"]["hopper"]
+    assert hop["train_sps"] == 800.0 and hop["source"] == "c.json"  # the newer measurement
+    assert hop["ratio"] == pytest.approx(0.8)
+    assert "swimmer" not in out["tasks"]  # an error row is not a result
+    assert out["raw"]["hopper"]["4096"]["sps"] == 4e5  # the ls=50 row is not the library's default
+    assert out["raw"]["hopper"]["1"]["sps"] == 200.0 and "swimmer" not in out["raw"]
+    assert out["brax_ppo"]["halfcheetah"]["sps"] == 50.0
+    assert out["ppo_speedup_vs_brax"] == pytest.approx(3.0)
+    assert "tasks.hopper" not in out["missing"] and "tasks.swimmer" in out["missing"]
+    assert "raw.swimmer.1" in out["missing"] and "raw.hopper.1" not in out["missing"]
+    assert "table3_4_wall_s" in out["missing"] and "table3_4_wall_s" not in out
+    md = latest.markdown(out)
+    assert "| hopper | 192 | 1,000 | 800 | 0.80 |" in md and "ratio ours / brax: 3.00" in md
+
+
+def test_table3_4_total_carries_its_measured_flag():
+    total = {"measured_wall_s": 700.0, "table3_4_wall_s": 850.0, "projected": True, "measured": False,
+             "measured_at": "2026-12-14T03:00:00"}
+    out = latest.collect([("t.json", _throughput_doc(H100, table3_4={"_total": total}))])
+    assert out["table3_4_wall_s"] == 850.0 and out["table3_4_wall_s_measured"] is False
+    assert "PROJECTED" in latest.markdown(out)
+
+
+def test_cards_are_never_mixed():
+    docs = [("a.json", _throughput_doc(H100)), ("b.json", _throughput_doc("NVIDIA H200"))]
+    with pytest.raises(SystemExit, match="2 cards.*H100.*H200"):
+        latest.collect(docs)
+    assert latest.collect(docs, device="NVIDIA H200")["sources"] == ["b.json"]
+    with pytest.raises(SystemExit, match="device='A100'.*H100"):
+        latest.collect(docs, device="A100")
+
+
+def test_cli_writes_three_files_and_skips_its_own_output(tmp_path):
+    src, out = tmp_path / "call1", tmp_path / "bench"
+    _write(src, "x-throughput.json", _throughput_doc(H100, train={"reacher": _train_row(10.0, 9.0, "t")}))
+    _write(src, "latest.json", {"device": "ignored card"})  # a derived file: never a source
+    latest.main([str(src), f"out={out}"])
+    files = sorted(os.listdir(out))
+    assert files == ["latest-nvidia-h100-80gb-hbm3-2026-12-14.json", "latest-nvidia-h100-80gb-hbm3-2026-12-14.md",
+                     "latest.json"]
+    with open(out / "latest.json") as f:
+        doc = json.load(f)
+    assert doc["tasks"]["reacher"]["train_sps"] == 9.0
+    latest.main([str(src), str(out), f"out={out}"])  # its own files among the sources: skipped
+    with open(out / "latest.json") as f:
+        assert json.load(f)["sources"] == doc["sources"]
+
+
+@pytest.mark.parametrize("args, message", [(["nowhere"], "no such benchmark folder"),
+                                           (["out=x", "colour=red"], "unknown option.*colour")])
+def test_cli_bad_input_exits_2(tmp_path, args, message):
+    proc = subprocess.run([sys.executable, "-m", "experiments.latest", *args], capture_output=True, text=True,
+                          cwd=os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+    assert proc.returncode == 2
+    assert re.search(message, proc.stderr), proc.stderr
