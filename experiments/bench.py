@@ -1483,7 +1483,11 @@ def start_mps(root):
     env = dict(os.environ, **extra)
     try:
         started = subprocess.run([exe, "-d"], env=env, capture_output=True, text=True, timeout=30)
-        if started.returncode:
+        # rc != 0 with our pipe folder: most often the daemon of an earlier call on this (warm) machine,
+        # killed at its time limit before stop_mps; the client check below tells whether it serves
+        reused = started.returncode != 0
+        if reused and subprocess.run([exe], input="get_server_list\n", env=env, capture_output=True, text=True,
+                                     timeout=30).returncode:
             return None, f"mps: daemon did not start (rc {started.returncode}: {started.stderr[-300:]})"
         check = subprocess.run([sys.executable, "-c", "import jax.numpy as j; print(float(j.ones(2).sum()))"],
                                env=dict(env, XLA_PYTHON_CLIENT_PREALLOCATE="false"), capture_output=True,
@@ -1494,7 +1498,8 @@ def start_mps(root):
     if check.returncode or "2.0" not in check.stdout:
         stop_mps(extra)
         return None, f"mps: a JAX client failed through it ({check.stderr[-300:]}); processes time-slice the GPU"
-    return extra, f"mps: daemon running ({extra['CUDA_MPS_PIPE_DIRECTORY']}); sweeps share the GPU"
+    how = "an earlier call's daemon reused" if reused else "daemon running"
+    return extra, f"mps: {how} ({extra['CUDA_MPS_PIPE_DIRECTORY']}); sweeps share the GPU"
 
 
 def stop_mps(extra):
@@ -1574,24 +1579,47 @@ def _table3_4_loop(flags, doc, budget, jobs, conc, total_steps, root, logs, env,
             wall = time.perf_counter() - t0
             del running[key]
             row = _job_row(job, proc, wall, over, conc, total_steps, log_path)
+            prev = doc.doc.get(job["section"], {}).get(key)
+            kept = _nothing_left(row) and prev is not None and "error" not in prev
+            if kept:  # finished by an earlier call: its measured row stays, not this call's ~0 s recheck
+                row = prev
+                print(f"table3_4: {key} was finished by an earlier call; its row is kept", flush=True)
+            else:
+                doc.set(job["section"], key, row)
+                print(f"table3_4: {key} finished in {wall:.0f} s (rc {proc.returncode})", flush=True)
             if "error" not in row:
-                done.append((job, row))
-            if key in t34_keys and not any(k in t34_keys for k in running) and \
+                done.append((job, row, kept))
+            if t34_end is None and key in t34_keys and not any(k in t34_keys for k in running) and \
                     not any(j["key"] in t34_keys for j in pending):
-                t34_end = time.perf_counter()
-            doc.set(job["section"], key, row)
-            print(f"table3_4: {key} finished in {wall:.0f} s (rc {proc.returncode})", flush=True)
+                t34_end = time.perf_counter()  # the total is written now: a later kill cannot lose it
+                _set_table3_4_total(flags, doc, done, len(t34_keys), conc, total_steps, t34_end - t_start,
+                                    mps_on, root)
     wall = time.perf_counter() - t_start
-    if t34_keys:
-        t34_done = [r for j, r in done if j["section"] == "table3_4"]
-        doc.set("table3_4", "_total", _table3_4_total(flags, t34_done, len(t34_keys), conc, total_steps,
-                                                      (t34_end or time.perf_counter()) - t_start, mps_on, root))
+    if t34_keys and t34_end is None:  # stopped before Table 3.4 ended: the partial total / projection
+        _set_table3_4_total(flags, doc, done, len(t34_keys), conc, total_steps, wall, mps_on, root)
+    done = [(j, r) for j, r, _ in done]
     others = [r for j, r in done if j["section"] == "presets"]
     if len(jobs) > len(t34_keys):
         doc.set("presets", "_total", {"measured_wall_s": wall, "jobs_planned": len(jobs) - len(t34_keys),
                                       "jobs_done": len(others), "concurrency": conc, "presets": flags["presets"],
                                       "resumed_jobs": [r["task"] for r in others if r.get("resumed")],
                                       "note": "wall of the whole invocation, Table 3.4's tasks included"})
+
+
+def _nothing_left(row):
+    """True when a sweep found every group already finished (it ran nothing this call)."""
+    lines = row.get("resumed") or []
+    return bool(lines) and all("already finished" in ln for ln in lines)
+
+
+def _set_table3_4_total(flags, doc, done, planned, conc, total_steps, wall, mps_on, root):
+    """Write Table 3.4's `_total`, unless every task was finished by an earlier call whose total
+    is already there (this call measured nothing new)."""
+    t34 = [(r, kept) for j, r, kept in done if j["section"] == "table3_4"]
+    if t34 and all(kept for _, kept in t34) and "_total" in doc.doc.get("table3_4", {}):
+        return
+    doc.set("table3_4", "_total", _table3_4_total(flags, [r for r, _ in t34], planned, conc, total_steps,
+                                                  wall, mps_on, root))
 
 
 def _table3_4_total(flags, done, planned, conc, total_steps, wall, mps_on, root):

@@ -1,7 +1,10 @@
 """Merge benchmark folders of one card into `benchmarks/latest.json` (+ a dated copy latest-<card>-<date>.json and .md).
 
     python -m experiments.latest benchmarks/nvidia-h100-2026-12-14-call1 benchmarks/... [out=benchmarks]
-        [device="NVIDIA H100 80GB HBM3"]
+        [device="NVIDIA H100 80GB HBM3"] [t34_log=PATH]
+
+t34_log: a table3_4 bench log whose call's results file was lost; Table 3.4's wall is then read
+from its lines when no source has a `_total` (see `table3_4_from_log`).
 
 The GPU calls of a session each write a folder (`experiments.bench` output: `<card>-throughput.json`
 from the train / brax_ppo / table3_4 modes, `<card>-<date>.json` from the raw mode). This gathers,
@@ -84,6 +87,12 @@ def _raw_default(row) -> bool:
     return from_default and row.get("ls_iterations") in (8, None) and "error" not in row
 
 
+def _default_flags(doc) -> bool:
+    """False for files measured with loop command buffers off (a lever, not the library's default)."""
+    flags = [inv.get("flags", {}) for inv in doc.get("invocations", [])] + [doc.get("flags") or {}]
+    return not any(f.get("command_buffers") == "0" for f in flags)
+
+
 def collect(docs, device=None):
     """The latest.json dict from [(path, doc)] of one card (see the module docstring)."""
     cards = sorted({device_of(d) for _, d in docs if device_of(d)})
@@ -103,13 +112,20 @@ def collect(docs, device=None):
         jax_versions.add(doc.get("jax_version") or env.get("jax"))
         if doc.get("date"):
             dates.add(doc["date"])
+        if not _default_flags(doc):
+            out.setdefault("skipped_sources", []).append(f"{path}: command_buffers=0 (not the library's default)")
+            continue
         if doc.get("mode") == "raw":
             for row in doc.get("results", []):
                 if _raw_default(row):
+                    when = (row.get("device_window") or [0.0])[0]
                     entry = {"sps": row["steps_per_s"], "step_latency_ms": row["step_latency_ms"],
                              "compile_s": row.get("compile_s_est"), "first_call_s": row.get("first_call_s"),
-                             "source": path}
-                    out["raw"].setdefault(row["task"], {})[str(row["batch"])] = entry
+                             "device_window_start": when, "source": path}
+                    cell = out["raw"].setdefault(row["task"], {})
+                    old = cell.get(str(row["batch"]))
+                    if old is None or when >= old["device_window_start"]:
+                        cell[str(row["batch"])] = entry
             continue
         for task, row in (doc.get("train") or {}).items():
             if "error" in row or "train_sps" not in row:
@@ -135,6 +151,33 @@ def collect(docs, device=None):
         out["ppo_speedup_vs_brax"] = o["sps"] / b["sps"]
     out["missing"] = missing_keys(out)
     return out
+
+
+_STARTED = re.compile(r"^table3_4: started (\S+) ")
+_FINISHED = re.compile(r"^table3_4: (\S+) finished in ([0-9.]+) s \(rc (-?\d+)\)")
+
+
+def table3_4_from_log(text, tasks=SEVEN):
+    """Table 3.4's wall time from an `experiments.bench table3_4` log (its printed lines), for when
+    the results file of that call was lost. Only when every Table 3.4 task started before any sweep
+    finished (all ran at once) is the longest task's wall the protocol's wall; else SystemExit.
+    Returns the `_total`-like dict (measured from the first sweep's start)."""
+    started, finished, first_finish = [], {}, None
+    for i, line in enumerate(text.splitlines()):
+        if m := _STARTED.match(line):
+            started.append((i, m.group(1)))
+        elif m := _FINISHED.match(line):
+            first_finish = i if first_finish is None else first_finish
+            finished.setdefault(m.group(1), (float(m.group(2)), int(m.group(3))))
+    late = [t for i, t in started if t in tasks and first_finish is not None and i > first_finish]
+    lacking = [t for t in tasks if t not in finished or finished[t][1] != 0]
+    if lacking or late:
+        raise SystemExit(f"log does not give Table 3.4's wall: unfinished or failed {lacking}, started late {late}")
+    return {"table3_4_wall_s": max(finished[t][0] for t in tasks), "measured": True,
+            "tasks_done": len(tasks), "per_task_wall_s": {t: finished[t][0] for t in tasks},
+            "basis": ("the bench log's per-task walls; all tasks started together before any finished, so "
+                      "the longest is the protocol's wall from the first sweep's start (compile included; "
+                      "the bench's own MPS setup before it not included)")}
 
 
 def missing_keys(out):
@@ -213,13 +256,19 @@ def write(out, folder):
 def main(argv=None):
     args = list(sys.argv[1:] if argv is None else argv)
     opts = dict(a.split("=", 1) for a in args if "=" in a and not os.path.exists(a))
-    bad = sorted(set(opts) - {"out", "device"})
+    bad = sorted(set(opts) - {"out", "device", "t34_log"})
     if bad:
-        raise SystemExit(f"unknown option(s) {', '.join(bad)}; valid: out=, device=")
+        raise SystemExit(f"unknown option(s) {', '.join(bad)}; valid: out=, device=, t34_log=")
     sources = [a for a in args if a.split("=", 1)[0] not in opts]
     if not sources:
         raise SystemExit("give one or more benchmark folders or files")
     out = collect(load_sources(sources), opts.get("device"))
+    if "t34_log" in opts and "table3_4_wall_s" not in out:
+        with open(opts["t34_log"]) as f:
+            out["table3_4"] = dict(table3_4_from_log(f.read()), source=opts["t34_log"])
+        out["table3_4_wall_s"] = out["table3_4"]["table3_4_wall_s"]
+        out["table3_4_wall_s_measured"] = True
+        out["missing"] = missing_keys(out)
     paths = write(out, opts.get("out", "benchmarks"))
     print(markdown(out))
     print("wrote " + ", ".join(paths))

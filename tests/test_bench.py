@@ -137,9 +137,10 @@ def test_procs_children_compile_together_and_time_alone(tmp_path):
     assert max(r["device_window"][1] for r in rows[:2]) <= min(r["device_window"][0] for r in rows[2:])
 
 
-def test_table3_4_mode_runs_a_sweep_and_flags_a_resumed_one(tmp_path):
+def test_table3_4_mode_runs_a_sweep_and_keeps_its_row_when_rechecked(tmp_path):
     """table3_4 end to end on the toy (a sweep subprocess per task): wall, compile and run times are
-    recorded; a second call on the same runs_dir finds the work done and says the wall is partial."""
+    recorded; a second call on the same runs_dir finds the work done and keeps the first call's
+    measured row and total instead of overwriting them with its own ~0 s recheck."""
     out, runs = str(tmp_path / "out"), str(tmp_path / "runs")
     words = ["table3_4", "tasks=point_mass", "total_steps=4096", "seeds=1", "num_envs=4", "mps=1",
              f"runs_dir={runs}", "sweep_args=eval_episodes=2;steps_per_iter=256;minibatch_size=64", f"out={out}"]
@@ -151,8 +152,9 @@ def test_table3_4_mode_runs_a_sweep_and_flags_a_resumed_one(tmp_path):
     assert not first["_total"]["mps"]  # no MPS daemon on a CPU machine: noted, plain processes
     bench.main(words)
     second = _load(out)["table3_4"]
-    assert second["point_mass"]["resumed"] and second["_total"]["resumed_tasks"] == ["point_mass"]
-    assert second["_total"]["measured"] is False
+    assert second["point_mass"] == first["point_mass"] and second["_total"] == first["_total"]
+    log = open(os.path.join(out, "table3_4-logs", "point_mass.log")).read()
+    assert "already finished" in log  # the second call did run the sweep, which found nothing to do
 
 
 def test_raw_disable_variants_and_bad_name(tmp_path, capsys):

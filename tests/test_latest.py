@@ -108,3 +108,29 @@ def test_cli_bad_input_exits_2(tmp_path, args, message):
                           cwd=os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
     assert proc.returncode == 2
     assert re.search(message, proc.stderr), proc.stderr
+
+
+def test_table3_4_wall_from_a_log_only_when_all_tasks_ran_at_once():
+    tasks = ("a", "b")
+    lines = ["jax 0.11.2 on X", "table3_4: started a (1 running)", "table3_4: started b (2 running)",
+             "table3_4: a finished in 134 s (rc 0)", "table3_4: started fig3.6/a/mmpo (2 running)",
+             "table3_4: b finished in 404 s (rc 0)", "table3_4: fig3.6/a/mmpo finished in 900 s (rc 130)"]
+    total = latest.table3_4_from_log("\n".join(lines), tasks)
+    assert total["table3_4_wall_s"] == 404.0 and total["per_task_wall_s"] == {"a": 134.0, "b": 404.0}
+    late = [lines[1], lines[3], lines[2], lines[5]]  # b started after a finished: max wall is not the total
+    with pytest.raises(SystemExit, match="started late \\['b'\\]"):
+        latest.table3_4_from_log("\n".join(late), tasks)
+    failed = lines[:5] + ["table3_4: b finished in 404 s (rc 130)"]
+    with pytest.raises(SystemExit, match="unfinished or failed \\['b'\\]"):
+        latest.table3_4_from_log("\n".join(failed), tasks)
+
+
+def test_lever_files_and_older_raw_rows_do_not_replace_defaults():
+    off = _throughput_doc(H100, train={"hopper": _train_row(1000.0, 999.0, "2026-12-15T00:00:00")})
+    off["invocations"] = [{"flags": {"command_buffers": "0"}}]
+    on = _throughput_doc(H100, train={"hopper": _train_row(1000.0, 900.0, "2026-12-14T00:00:00")})
+    new = _raw_doc(H100, [_raw_row("hopper", 1, 300.0, device_window=[20.0, 21.0])])
+    old = _raw_doc(H100, [_raw_row("hopper", 1, 200.0, device_window=[10.0, 11.0])])
+    out = latest.collect([("on.json", on), ("off.json", off), ("new.json", new), ("old.json", old)])
+    assert out["tasks"]["hopper"]["train_sps"] == 900.0 and "off.json" in out["skipped_sources"][0]
+    assert out["raw"]["hopper"]["1"]["sps"] == 300.0  # the newer measurement, whatever the order
