@@ -58,8 +58,8 @@ Flags
 Flags of train / brax_ppo / table3_4
 - algo (mmpo), runs (12 = 2 configs x 6 seeds; mmpo alternates Table 3.4's two points),
   num_envs (16), iterations (2, per timed chunk), total_steps (1e6: sets the iteration count the
-  trainer anneals over; table3_4: steps per run), steps_per_iter / epochs / minibatch_size
-  (default: the algorithm's), repeats (steady calls, best taken), ls_iterations (one value or
+  trainer anneals over; table3_4: steps per run), steps_per_iter / epochs / minibatch_size / learner_unroll
+  (default: the algorithm's; learner_unroll = StaticConfig.learner_unroll, the minibatch scan's unroll), repeats (steady calls, best taken), ls_iterations (one value or
   default), inner (1: also time brax's own env.step without our time limit / auto-reset),
   compile_workers (0: compile then time, task by task; K: K threads compile the train tasks
   while the main thread times what is ready: far shorter wall time; every row then records
@@ -138,6 +138,7 @@ DEFAULTS = {
     "steps_per_iter": "",
     "epochs": "",
     "minibatch_size": "",
+    "learner_unroll": "",
     "inner": "0",
     "ppo_task": "halfcheetah",
     "ppo_envs": "2048",
@@ -1022,7 +1023,7 @@ def train_static(flags, task, algo=None, **over):
 
     algo = algo or flags["algo"]
     kw = {"num_envs": int(flags["num_envs"]), "total_steps": int(float(flags["total_steps"]))}
-    for k in ("steps_per_iter", "epochs", "minibatch_size"):
+    for k in ("steps_per_iter", "epochs", "minibatch_size", "learner_unroll"):
         if flags[k]:
             kw[k] = int(flags[k])
     kw.update(over)
@@ -1036,7 +1037,8 @@ def _train_row(flags, static):
             "rollout_length": static.rollout_length, "epochs": static.epochs,
             "minibatch_size": static.minibatch_size,
             "sequential_env_steps": static.rollout_length * iterations,
-            "ls_iterations": _single_ls(flags), "repeats": int(flags["repeats"])}
+            "ls_iterations": _single_ls(flags), "repeats": int(flags["repeats"]),
+            "learner_unroll": static.learner_unroll}
 
 
 def prepare_train_task(flags, task):

@@ -128,8 +128,8 @@ def collect(docs, device=None):
                         cell[str(row["batch"])] = entry
             continue
         for task, row in (doc.get("train") or {}).items():
-            if "error" in row or "train_sps" not in row:
-                continue
+            if "error" in row or "train_sps" not in row or row.get("learner_unroll", 1) != 1:
+                continue  # failed, or a lever's measurement (not the library's default)
             entry = {k: row[k] for k in TASK_KEYS if k in row}
             if _newer(entry, out["tasks"].get(task)):
                 out["tasks"][task] = dict(entry, source=path)

@@ -44,7 +44,7 @@ GENERAL_KEYS = {
     "distributed": "auto (default), on or off: jax.distributed over several hosts, each training a block of the runs (docs/MULTI_GPU.md)",
 }
 INT_STATIC = ("num_envs", "steps_per_iter", "epochs", "minibatch_size", "total_steps", "cg_iters", "ls_steps",
-              "value_epochs", "value_minibatch", "eval_episodes")
+              "value_epochs", "value_minibatch", "eval_episodes", "learner_unroll")
 BOOL_STATIC = ("normalize_obs", "scale_reward", "anneal")
 CHOICE_STATIC = {"mmpo_update": ("sequential", "simultaneous"), "divergence": ("kl", "alpha"),
                  "action_bounds": config.ACTION_BOUNDS}

@@ -29,7 +29,7 @@ class ConfigError(ValueError):
 
 ACTION_BOUNDS = ("clip", "simulator")
 # StaticConfig fields added after runs were first checkpointed, with the value those runs implicitly had.
-ADDED_FIELDS = {"action_bounds": "clip"}
+ADDED_FIELDS = {"action_bounds": "clip", "learner_unroll": 1}
 
 
 @dataclasses.dataclass(frozen=True)
@@ -59,6 +59,8 @@ class StaticConfig:
         thesis task's actuators are ctrllimited) and the control cost sees the raw action, as in
         gym's -v2 tasks under OpenAI baselines (the thesis' runs). Log-probs use the raw sample in both.
       eval_episodes: final-score episodes per seed (SPEC section 9: 20).
+      learner_unroll: minibatch steps per iteration of the learner's `lax.scan` (its `unroll`): a
+        GPU lever against per-iteration loop overhead; the arithmetic is the same for every value.
     """
 
     algo: str = "mmpo"
@@ -81,6 +83,7 @@ class StaticConfig:
     episode_length: int | None = None
     eval_episodes: int = 20
     action_bounds: str = "clip"
+    learner_unroll: int = 1
 
     @property
     def clip_actions(self) -> bool:
@@ -245,6 +248,8 @@ def validate_static(cfg: StaticConfig) -> None:
         raise ConfigError(f"total_steps={cfg.total_steps} is less than one iteration (steps_per_iter={cfg.steps_per_iter})")
     if cfg.action_bounds not in ACTION_BOUNDS:
         raise ConfigError(f"action_bounds={cfg.action_bounds!r}; valid choices: {', '.join(ACTION_BOUNDS)}")
+    if not isinstance(cfg.learner_unroll, int) or cfg.learner_unroll < 1:
+        raise ConfigError(f"learner_unroll={cfg.learner_unroll!r}; valid choices: an integer >= 1")
     if cfg.mmpo_update not in ("sequential", "simultaneous"):
         raise ConfigError(f"mmpo_update={cfg.mmpo_update!r}; valid choices: sequential, simultaneous")
     if cfg.divergence not in ("kl", "alpha"):

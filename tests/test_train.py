@@ -100,3 +100,16 @@ def test_invalid_static_config_is_rejected():
         config.default_static("sac", "hopper")
     with pytest.raises(config.ConfigError, match="eps=-1"):
         config.default_hparams("mmpo", eps=-1)
+
+
+@pytest.mark.parametrize("algo", ["mmpo", "ppo", "trpo"])
+def test_learner_unroll_keeps_the_arithmetic(algo):
+    """StaticConfig.learner_unroll (the minibatch scan's unroll, a GPU lever) trains the same run."""
+    hp = config.default_hparams(algo).as_arrays()
+    key = jax.random.PRNGKey(3)
+    _, one = jax.jit(make_train(toy_static(algo)))(hp, key)
+    _, four = jax.jit(make_train(toy_static(algo, learner_unroll=4)))(hp, key)
+    assert_metrics_close(one, four)
+    np.testing.assert_allclose(np.asarray(one["loss_value"]), np.asarray(four["loss_value"]), rtol=RTOL)
+    with pytest.raises(config.ConfigError, match="learner_unroll=0.*integer >= 1"):
+        toy_static(algo, learner_unroll=0)

@@ -73,16 +73,17 @@ def take(batch: Batch, idx: jax.Array) -> Batch:
 
 
 def minibatch_epochs(body: Callable, carry: Any, batch_size: int, minibatch_size: int, epochs: int,
-                     key: jax.Array) -> tuple[Any, Any]:
+                     key: jax.Array, unroll: int = 1) -> tuple[Any, Any]:
     """Scan `body(carry, idx [K]) -> (carry, info)` over `epochs` shuffled passes of K-sized minibatches.
 
+    unroll: minibatch steps per scan iteration (`StaticConfig.learner_unroll`; same arithmetic).
     Returns the final carry and info stacked to [epochs, batch_size // K].
     """
     n_mb = batch_size // minibatch_size
 
     def epoch(c: Any, k: jax.Array) -> tuple[Any, Any]:
         perm = jax.random.permutation(k, batch_size).reshape(n_mb, minibatch_size)
-        return jax.lax.scan(body, c, perm)
+        return jax.lax.scan(body, c, perm, unroll=min(unroll, n_mb))
 
     return jax.lax.scan(epoch, carry, jax.random.split(key, epochs))
 
@@ -94,7 +95,8 @@ def minibatch_update(minibatch: Callable, static) -> Callable:
     def update(state: AlgoState, batch: Batch, hp, key: jax.Array, progress: jax.Array):
         del progress
         body = lambda s, idx: minibatch(s, take(batch, idx), hp)  # noqa: E731
-        state, info = minibatch_epochs(body, state, batch.obs.shape[0], static.minibatch_size, static.epochs, key)
+        state, info = minibatch_epochs(body, state, batch.obs.shape[0], static.minibatch_size, static.epochs, key,
+                                       static.learner_unroll)
         return state, jax.tree.map(jnp.mean, info)
 
     return update

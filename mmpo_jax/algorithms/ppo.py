@@ -83,7 +83,7 @@ def make(static, nets: Networks, adaptive_kl: bool = False) -> base.Algorithm:
         lr, clip = hp.lr * frac, hp.clip * frac
         body = lambda s, idx: minibatch(s, base.take(batch, idx), hp, lr, clip)  # noqa: E731
         state, info = base.minibatch_epochs(body, state, batch.obs.shape[0], static.minibatch_size,
-                                            static.epochs, key)
+                                            static.epochs, key, static.learner_unroll)
         info = jax.tree.map(jnp.mean, info)
         if adaptive_kl:
             mean, log_std = nets.policy(state.policy, batch.obs)

@@ -64,7 +64,8 @@ def make(static, nets: Networks) -> base.Algorithm:
             return (value, opt_v), l_v
 
         (value, opt_v), l_v = base.minibatch_epochs(body, (state.value, state.opt.value), batch.obs.shape[0],
-                                                    static.value_minibatch, static.value_epochs, key)
+                                                    static.value_minibatch, static.value_epochs, key,
+                                                    static.learner_unroll)
         return value, opt_v, jnp.mean(l_v)
 
     def update(state: base.AlgoState, batch: base.Batch, hp, key, progress):
