@@ -269,7 +269,10 @@ def run_job(spec: SweepSpec, task: str, group, runs: range, ck_dir: str, progres
 
         chunk = spec.checkpoint_every or _auto_chunk(n_total)
         compiled: dict[int, Any] = {}
-        compile_s, run_s, run_iters = 0.0, 0.0, 0
+        # timing accumulates over the calls a run takes (a resumed run reports the whole run's)
+        before = ck.restored_info.get("timing", {}) if done else {}
+        compile_s, run_s = float(before.get("compile_s", 0.0)), float(before.get("run_s", 0.0))
+        run_iters = int(before.get("run_iters", 0))
         nan_seen = (chunks["nan"][0][:, -1] > 0) if done else np.zeros(r, bool)
         where = _placement_words(runs, C * S, D, padded)
         while done < n_total:
@@ -295,7 +298,8 @@ def run_job(spec: SweepSpec, task: str, group, runs: range, ck_dir: str, progres
                 chunks[k].append(m[k])
             done += n
             ck.save(done, {"state": to_disk(states),
-                           "metrics": {k: np.concatenate(chunks[k], axis=1).reshape(lead + (done,)) for k in names}})
+                           "metrics": {k: np.concatenate(chunks[k], axis=1).reshape(lead + (done,)) for k in names}},
+                    info={"timing": {"compile_s": compile_s, "run_s": run_s, "run_iters": run_iters}})
             _report_chunk(progress, tag, static, group, seeds, cfg_of, m, done, n_total, run_s, run_iters, nan_seen)
             stop["chunks"] += 1
             if stop["limit"] is not None and stop["chunks"] >= stop["limit"]:

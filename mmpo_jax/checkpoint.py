@@ -101,6 +101,7 @@ class Checkpointer:
         self.metadata = json.loads(json.dumps(metadata or {}))  # normalise (tuples -> lists)
         self._max_to_keep = max_to_keep
         self._manager: ocp.CheckpointManager | None = None
+        self.restored_info: dict[str, Any] = {}  # `info` of the last restored checkpoint
 
     def _mngr(self) -> ocp.CheckpointManager:
         if self._manager is None:
@@ -118,10 +119,13 @@ class Checkpointer:
         steps = self.all_steps()
         return steps[-1] if steps else None
 
-    def save(self, step: int, tree: Any) -> None:
-        """Write `tree` as checkpoint `step` (blocking; atomic rename when complete)."""
+    def save(self, step: int, tree: Any, info: dict[str, Any] | None = None) -> None:
+        """Write `tree` as checkpoint `step` (blocking; atomic rename when complete).
+
+        info: JSON-serialisable facts about the run so far (e.g. accumulated timing); stored beside
+        the metadata, not compared on restore, read back as `restored_info`."""
         mngr = self._mngr()
-        meta = {**self.metadata, "structure": _describe(tree)}
+        meta = {**self.metadata, "structure": _describe(tree), "info": json.loads(json.dumps(info or {}))}
         mngr.save(int(step), args=ocp.args.Composite(
             state=ocp.args.StandardSave(_to_storable(tree)),
             meta=ocp.args.JsonSave(meta)), force=True)
@@ -146,7 +150,7 @@ class Checkpointer:
                                   f"{type(e).__name__}: {e}") from e
         if not isinstance(meta, dict):
             raise CheckpointError(f"checkpoint {where} has no readable metadata")
-        found_meta = {k: v for k, v in meta.items() if k != "structure"}
+        found_meta = {k: v for k, v in meta.items() if k not in ("structure", "info")}
         d = _diff(self.metadata, found_meta, "metadata")
         if d:
             raise CheckpointError(f"checkpoint {where} belongs to a different run:\n{d}")
@@ -177,6 +181,8 @@ class Checkpointer:
         for t, r in zip(jax.tree.leaves(target), jax.tree.leaves(tree)):
             if np.shape(t) != np.shape(r):
                 raise CheckpointError(f"checkpoint {where}: leaf shape {np.shape(r)} != expected {np.shape(t)}")
+        info = meta.get("info", {})  # checkpoints written before `info` existed have none
+        self.restored_info = info if isinstance(info, dict) else {}
         return step, tree
 
     def close(self) -> None:

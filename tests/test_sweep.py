@@ -185,6 +185,9 @@ def test_tiny_sweep_files_report_resume_and_nan(tmp_path, monkeypatch, capsys):
         np.testing.assert_array_equal(m[k], m2[k], err_msg=k)
     r2 = json.load(open(os.path.join(part, "results.json")))["groups"][0]
     assert r2["sampled"] == g["sampled"] and r2["mean_action"] == g["mean_action"]
+    # the resumed run's timing covers the whole run (both calls), as the uninterrupted one's does
+    assert r2["timing"]["env_steps"] == g["timing"]["env_steps"] > 0
+    assert r2["timing"]["run_s"] > 0 and r2["timing"]["compile_s"] > 0
 
     # rerunning a finished command is a no-op that rewrites the report; a different command is refused
     before = _listing(part)
