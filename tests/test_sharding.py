@@ -129,7 +129,10 @@ def test_devices_and_distributed_keys(tmp_path, monkeypatch, capsys):
 @pytest.fixture(scope="module")
 def child(tmp_path_factory):
     out = tmp_path_factory.mktemp("sharded")
-    env = {**os.environ, "XLA_FLAGS": "--xla_force_host_platform_device_count=4",
+    # the 4 simulated devices are threads of one process: on a loaded 2-core machine one can reach a
+    # collective > 40 s (XLA's default) after the others, which then abort the process; allow 600 s
+    flags = "--xla_force_host_platform_device_count=4 --xla_cpu_collective_call_terminate_timeout_seconds=600"
+    env = {**os.environ, "XLA_FLAGS": flags,
            "JAX_PLATFORMS": "cpu", "PYTHONPATH": os.getcwd() + os.pathsep + os.environ.get("PYTHONPATH", "")}
     for k in (runner.STOP_ENV, runner.PROCESS_ENV):
         env.pop(k, None)
