@@ -1620,8 +1620,9 @@ def _set_table3_4_total(flags, doc, done, planned, conc, total_steps, wall, mps_
     t34 = [(r, kept) for j, r, kept in done if j["section"] == "table3_4"]
     if t34 and all(kept for _, kept in t34) and "_total" in doc.doc.get("table3_4", {}):
         return
-    doc.set("table3_4", "_total", _table3_4_total(flags, [r for r, _ in t34], planned, conc, total_steps,
-                                                  wall, mps_on, root))
+    # a task an earlier call finished did not run in this call's wall: it counts as resumed
+    rows = [dict(r, resumed=r.get("resumed") or ["finished by an earlier call"]) if kept else r for r, kept in t34]
+    doc.set("table3_4", "_total", _table3_4_total(flags, rows, planned, conc, total_steps, wall, mps_on, root))
 
 
 def _table3_4_total(flags, done, planned, conc, total_steps, wall, mps_on, root):

@@ -196,3 +196,32 @@ def test_protocol_jobs_queue_table3_4_first_then_one_sweep_per_preset_task_and_g
     _, bad = bench.parse_flags(["table3_4", "presets=table3.4,fig9"])
     with pytest.raises(SystemExit, match="fig9"):
         bench.protocol_jobs(bad, "/r")
+
+
+class _Doc:
+    def __init__(self, doc=None):
+        self.doc = doc or {}
+
+    def set(self, section, key, entry):
+        self.doc.setdefault(section, {})[key] = entry
+
+
+def test_table3_4_total_is_measured_only_when_every_task_ran_in_this_call():
+    from mmpo_jax import envs
+
+    _, flags = bench.parse_flags(["table3_4", "total_steps=1e6"])
+    row = {"wall_s": 100.0, "run_s": 80.0, "projected_wall_s": 100.0}
+    jobs = [{"section": "table3_4", "key": t, "task": t} for t in envs.NAMES]
+    fresh = [(j, dict(row, task=j["task"]), False) for j in jobs]
+    doc = _Doc()
+    bench._set_table3_4_total(flags, doc, fresh, 7, 7, 10 ** 6, 400.0, True, "/r")
+    assert doc.doc["table3_4"]["_total"]["measured"] and doc.doc["table3_4"]["_total"]["table3_4_wall_s"] == 400.0
+    mixed = [(j, r, i < 6) for i, (j, r, _) in enumerate(fresh)]  # six finished by an earlier call
+    doc = _Doc()
+    bench._set_table3_4_total(flags, doc, mixed, 7, 7, 10 ** 6, 120.0, True, "/r")
+    total = doc.doc["table3_4"]["_total"]
+    assert not total["measured"] and len(total["resumed_tasks"]) == 6 and "earlier call" in total["note"]
+    earlier = {"table3_4": {"_total": {"table3_4_wall_s": 404.0, "measured": True}}}
+    doc = _Doc(earlier)
+    bench._set_table3_4_total(flags, doc, [(j, r, True) for j, r, _ in fresh], 7, 7, 10 ** 6, 4.0, True, "/r")
+    assert doc.doc["table3_4"]["_total"] == {"table3_4_wall_s": 404.0, "measured": True}  # kept, not 4 s
