@@ -93,6 +93,19 @@ def _seed_keys(seeds: list[int], stream: int) -> jax.Array:
                       for s in seeds])
 
 
+def _host_rows(x: Any, r: int) -> Any:
+    """The first r rows of a (possibly sharded) array, copied to the host shard by shard.
+
+    Slicing a sharded array on the device would run an all-gather across the devices; on CPU the
+    simulated devices are threads of one pool, and that collective could wait forever for a thread
+    (a deadlock seen under load in tests/test_sharding.py). Typed PRNG keys go through their key data
+    and come back as typed keys on the host's default device."""
+    if hasattr(x, "dtype") and jnp.issubdtype(x.dtype, jax.dtypes.prng_key):
+        data = np.asarray(jax.device_get(jax.random.key_data(x)))[:r]
+        return jax.random.wrap_key_data(data, impl=jax.random.key_impl(x))
+    return np.asarray(jax.device_get(x))[:r]
+
+
 def _auto_chunk(n: int) -> int:
     """Iterations per chunk: a divisor of n giving 8..50 chunks, closest to 20 (one compile), else ceil(n/20)."""
     cands = [d for d in range(1, n + 1) if n % d == 0 and 8 <= n // d <= 50]
@@ -236,8 +249,8 @@ def run_job(spec: SweepSpec, task: str, group, runs: range, ck_dir: str, progres
     hps = jax.device_put(sharding.pad(jax.tree.map(lambda x: x[cfg_of], _stack_hparams(group.points)), D), sh)
     keys = jax.device_put(sharding.pad(_seed_keys(seeds, 0), D), sh)
 
-    def to_disk(tree):  # padded, sharded -> the real runs, laid out as in the checkpoint
-        return jax.tree.map(lambda x: x[:r].reshape(lead + x.shape[1:]), tree)
+    def to_disk(tree):  # padded, sharded -> the real runs on the host, laid out as in the checkpoint
+        return jax.tree.map(lambda x: _host_rows(x, r).reshape(lead + x.shape[1:]), tree)
 
     def from_disk(tree):
         flat = jax.tree.map(lambda x: x.reshape((r,) + x.shape[len(lead):]), tree)
