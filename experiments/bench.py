@@ -58,8 +58,9 @@ Flags
 Flags of train / brax_ppo / table3_4
 - algo (mmpo), runs (12 = 2 configs x 6 seeds; mmpo alternates Table 3.4's two points),
   num_envs (16), iterations (2, per timed chunk), total_steps (1e6: sets the iteration count the
-  trainer anneals over; table3_4: steps per run), steps_per_iter / epochs / minibatch_size / learner_unroll
-  (default: the algorithm's; learner_unroll = StaticConfig.learner_unroll, the minibatch scan's unroll), repeats (steady calls, best taken), ls_iterations (one value or
+  trainer anneals over; table3_4: steps per run), steps_per_iter / epochs / minibatch_size /
+  learner_unroll (default: the algorithm's; learner_unroll is StaticConfig.learner_unroll, the
+  minibatch scan's unroll), repeats (steady calls, best taken), ls_iterations (one value or
   default), inner (1: also time brax's own env.step without our time limit / auto-reset),
   compile_workers (0: compile then time, task by task; K: K threads compile the train tasks
   while the main thread times what is ready: far shorter wall time; every row then records
