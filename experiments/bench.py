@@ -97,7 +97,6 @@ import itertools
 import json
 import os
 import platform
-import re
 import sys
 import threading
 import time
@@ -107,6 +106,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from experiments import files
 from mmpo_jax import envs, xla_flags
 
 DEFAULTS = {
@@ -192,7 +192,7 @@ def card_name():
     dev = jax.devices()[0]
     if dev.platform == "cpu":
         return "cpu"
-    return re.sub(r"[^A-Za-z0-9]+", "-", dev.device_kind).strip("-").lower()
+    return files.card_slug(dev.device_kind)
 
 
 def environment_info():
@@ -1430,13 +1430,11 @@ def protocol_jobs(flags, root):
 
 def _sweep_timing(out, task):
     """(compile_s, run_s, env_steps, eval_s) summed over the groups' part files of one task."""
-    from experiments.files import load_npz
-
     parts = os.path.join(out, "parts")
     tot = np.zeros(4)
     for name in sorted(os.listdir(parts)):
         if name.startswith(f"{task}__") and name.endswith(".npz"):
-            tot += np.asarray(load_npz(os.path.join(parts, name))["timing"], np.float64)
+            tot += np.asarray(files.load_npz(os.path.join(parts, name))["timing"], np.float64)
     return tot.tolist()
 
 
@@ -1716,13 +1714,9 @@ def main(argv=None):
 
 def cli():
     """`python -m experiments.bench`: bad input (a SystemExit carrying a message) exits with status 2."""
-    try:
-        main()
-    except SystemExit as stop:
-        if isinstance(stop.code, str):
-            print(f"error: {stop.code}", file=sys.stderr)
-            sys.exit(2)
-        raise
+    from experiments.cli import run
+
+    run(main)
 
 
 if __name__ == "__main__":

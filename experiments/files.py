@@ -6,10 +6,16 @@ import io
 import json
 import math
 import os
+import re
 import tempfile
 from typing import Any
 
 import numpy as np
+
+
+def card_slug(device_kind: str) -> str:
+    """A card's name for file names: "NVIDIA H100 80GB HBM3" -> "nvidia-h100-80gb-hbm3"."""
+    return re.sub(r"[^A-Za-z0-9]+", "-", device_kind).strip("-").lower()
 
 
 def atomic_write_bytes(path: str, data: bytes) -> None:

@@ -33,6 +33,9 @@ import os
 import re
 import sys
 
+from experiments.cli import run
+from experiments.files import atomic_write_text, card_slug
+
 REQUIRED_TASK_KEYS = ("raw_sps", "train_sps", "batch", "compile_s", "step_latency_ms")
 TASK_KEYS = REQUIRED_TASK_KEYS + ("ratio", "raw_compile_s", "raw_first_call_s", "train_first_call_s",
                                   "train_s_per_iteration", "num_envs", "runs", "algo", "measured_at")
@@ -40,10 +43,6 @@ PPO_SECTIONS = {"brax_ppo_brax_solver": "brax_ppo", "brax_ppo": "brax_ppo_ls8",
                 "ours_ppo_same_config": "ours_ppo_same_config"}
 SEVEN = ("inverted_pendulum", "inverted_double_pendulum", "reacher", "swimmer", "hopper", "walker2d",
          "halfcheetah")
-
-
-def card_slug(device: str) -> str:
-    return re.sub(r"[^a-z0-9]+", "-", device.lower()).strip("-")
 
 
 def load_sources(paths):
@@ -235,21 +234,15 @@ def markdown(out):
     return "\n".join(lines)
 
 
-def _write(path, text):
-    with open(path + ".tmp", "w") as f:
-        f.write(text)
-    os.replace(path + ".tmp", path)
-
-
 def write(out, folder):
     """latest.json, latest-<card>-<date>.json and .md in `folder`; returns the three paths."""
     os.makedirs(folder, exist_ok=True)
     text = json.dumps(out, indent=1, allow_nan=False)
     stem = os.path.join(folder, f"latest-{card_slug(out['device'])}-{out['date']}")
     paths = (os.path.join(folder, "latest.json"), stem + ".json", stem + ".md")
-    _write(paths[0], text)
-    _write(paths[1], text)
-    _write(paths[2], markdown(out))
+    atomic_write_text(paths[0], text)
+    atomic_write_text(paths[1], text)
+    atomic_write_text(paths[2], markdown(out))
     return paths
 
 
@@ -275,13 +268,8 @@ def main(argv=None):
 
 
 def cli():
-    try:
-        main()
-    except SystemExit as stop:
-        if isinstance(stop.code, str):
-            print(f"error: {stop.code}", file=sys.stderr)
-            sys.exit(2)
-        raise
+    """`python -m experiments.latest`: bad input exits with status 2 (experiments.cli)."""
+    run(main)
 
 
 if __name__ == "__main__":
