@@ -12,7 +12,8 @@ Running in chunks (`run` twice with n and m iterations) gives exactly the state 
 run of n + m iterations: every key lives in the state. Metrics are a dict of float32 arrays
 [num_iterations] (SPEC section 9): env_steps, episode_return (mean raw return of the episodes that
 finished in the iteration, NaN when none did), episodes, entropy, kl (mean KL(new||old) on the batch
-after the update), entropy_change, nan (1 once any non-finite value appeared), plus the algorithm's
+after the update), entropy_change, nan (1 once any non-finite value appeared; from then on the run keeps its last finite
+parameters, `_freeze_if_diverged`), plus the algorithm's
 own (loss terms, MMPO's active-ramp shares, f-PPO's divergence estimate, TRPO's step statistics).
 """
 
@@ -78,6 +79,17 @@ def _episode_stats(traj: rollout.Transition) -> tuple[jax.Array, jax.Array]:
     return mean, count
 
 
+def _freeze_if_diverged(diverged: jax.Array, last_finite: base.AlgoState, new: base.AlgoState) -> base.AlgoState:
+    """A diverged run keeps the last parameters and optimizer states that were finite.
+
+    Its `nan` flag stays set (the report excludes it), but it goes on acting with a finite policy: a
+    NaN action would make MJX's solver run to its iteration limit in every step, and in a vmapped
+    sweep that slows every other run of the batch (seen on an H200: 17k -> 2.6k env steps/s per run
+    after two f-PPO alpha=5 seeds diverged on InvertedDoublePendulum).
+    """
+    return jax.tree.map(lambda old, x: jnp.where(diverged, old, x), last_finite, new)
+
+
 def make_trainer(static: StaticConfig, env=None, algorithm: base.Algorithm | None = None) -> Trainer:
     """Pure init/run functions for one run of `static` (vmap them over seeds and Hyperparams)."""
     validate_static(static)
@@ -106,6 +118,7 @@ def make_trainer(static: StaticConfig, env=None, algorithm: base.Algorithm | Non
         entropy = divergences.gaussian_entropy(log_std_new)
         finite = base.tree_all_finite((algo.policy, algo.value)) & jnp.isfinite(kl)
         nan = state.nan | ~finite
+        algo = _freeze_if_diverged(nan, state.algo, algo)
         ep_return, episodes = _episode_stats(traj)
         metrics = {"env_steps": (state.iteration + 1).astype(jnp.float32) * static.steps_per_iter,
                    "episode_return": ep_return, "episodes": episodes, "entropy": entropy, "kl": kl,

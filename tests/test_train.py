@@ -113,3 +113,24 @@ def test_learner_unroll_keeps_the_arithmetic(algo):
     np.testing.assert_allclose(np.asarray(one["loss_value"]), np.asarray(four["loss_value"]), rtol=RTOL)
     with pytest.raises(config.ConfigError, match="learner_unroll=0.*integer >= 1"):
         toy_static(algo, learner_unroll=0)
+
+
+def test_diverged_run_keeps_its_last_finite_parameters():
+    """A run that goes NaN (f-PPO alpha=5 at lr=0.99 on the toy task) stays flagged but is frozen at
+    the last finite parameters and optimizer states, so it keeps acting with finite actions."""
+    static = toy_static("fppo", total_steps=4 * 256)
+    t = make_trainer(static)
+    hp = config.default_hparams("fppo", alpha=5.0, lr=0.99).as_arrays()
+    s0 = t.init(hp, jax.random.PRNGKey(0))
+    run = jax.jit(t.run, static_argnums=2)
+    final, m = run(s0, hp, 4)
+    nan = np.asarray(m["nan"])
+    assert nan[-1] == 1.0, "alpha=5 with lr=0.99 should diverge on the toy task"
+    first = int(np.argmax(nan > 0))  # the iteration whose update was not finite
+    before = run(s0, hp, first)[0] if first else s0
+    assert bool(final.nan)
+    for a, b in zip(jax.tree.leaves(final.algo), jax.tree.leaves(before.algo)):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    assert all(np.isfinite(np.asarray(x)).all() for x in jax.tree.leaves(final.algo))
+    assert all(np.isfinite(np.asarray(x)).all() for x in jax.tree.leaves(final.collector)
+               if jnp.issubdtype(x.dtype, jnp.floating))
