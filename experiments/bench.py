@@ -62,6 +62,9 @@ Flags of train / brax_ppo / table3_4
   learner_unroll (default: the algorithm's; learner_unroll is StaticConfig.learner_unroll, the
   minibatch scan's unroll), repeats (steady calls, best taken), ls_iterations (one value or
   default), inner (1: also time brax's own env.step without our time limit / auto-reset),
+  split (1: also time an iteration's two halves apart, collect + GAE and the algorithm's update, each
+  its own compiled program over the same R runs, and count the update program's kernels; see
+  `prepare_split`),
   compile_workers (0: compile then time, task by task; K: K threads compile the train tasks
   while the main thread times what is ready: far shorter wall time; every row then records
   `background_compiles`, the compiles running beside its timing), early_compiles (1: start
@@ -97,6 +100,7 @@ import itertools
 import json
 import os
 import platform
+import re
 import sys
 import threading
 import time
@@ -141,6 +145,7 @@ DEFAULTS = {
     "minibatch_size": "",
     "learner_unroll": "",
     "inner": "0",
+    "split": "0",
     "ppo_task": "halfcheetah",
     "ppo_envs": "2048",
     "ppo_unroll": "20",
@@ -633,6 +638,17 @@ def throughput_markdown(doc):
                        f"{_f(r.get('ratio'), '.2f')} | {_f(r.get('step_latency_ms'), '.2f')} | "
                        f"{_f(r.get('compile_s'), '.1f')} | {_f(r.get('raw_compile_s'), '.1f')} | "
                        f"{(r.get('error') or '')[:80]} |")
+        split = {t: r for t, r in tr.items() if "split_update_s" in r}
+        if split:
+            out += ["", "### an iteration's halves, timed apart (split=1)", "",
+                    "| task | train ms/iteration | collect + GAE ms | update ms | update share | "
+                    "update kernels (fusions / custom calls) | update compile s |", "|---|---:|---:|---:|---:|---|---:|"]
+            for task, r in split.items():
+                k = r.get("split_update_kernels", {})
+                out.append(f"| {task} | {_f(1e3 * r.get('train_s_per_iteration', float('nan')), '.1f')} | "
+                           f"{_f(1e3 * r['split_collect_s'], '.1f')} | {_f(1e3 * r['split_update_s'], '.1f')} | "
+                           f"{_f(r.get('split_update_share'), '.2f')} | {k.get('fusions', '')} / "
+                           f"{k.get('custom_calls', '')} | {_f(r.get('split_update_compile_s'), '.1f')} |")
     ppo = [(sec, t, r) for sec in ("brax_ppo", "brax_ppo_brax_solver", "ours_ppo_same_config")
            for t, r in doc.get(sec, {}).items()]
     if ppo:
@@ -960,6 +976,59 @@ def time_training(static, env, hps, iterations, repeats, seed=0):
     return measure_training(prepare_training(static, env, hps, iterations, seed), repeats)
 
 
+def hlo_kernel_count(compiled) -> dict[str, int]:
+    """Kernel-launching instructions in a compiled program's optimised HLO text, counted once each
+    (a while body's kernels count once, not per trip): fusions, custom calls (e.g. cuBLAS gemms)
+    and everything else at the top level of a computation is not counted. A proxy for the
+    per-step launch cost on a GPU; on a CPU the fusion decisions differ."""
+    text = compiled.as_text() or ""
+    return {"fusions": len(re.findall(r"= [^=]*\bfusion\(", text)),
+            "custom_calls": len(re.findall(r"\bcustom-call\(", text)),
+            "while_loops": len(re.findall(r"\bwhile\(", text))}
+
+
+def prepare_split(static, env, hps, seed=0):
+    """An iteration's two halves as separate compiled programs over R runs (hps has a leading axis R):
+    `collect` (T env steps with pi_old, GAE, the Batch) and `update` (the algorithm's M epochs of
+    minibatch steps on that Batch). Their times add up to about one training iteration minus the
+    metrics; `update_s` is the learner's fixed cost that issue 6's target 1 is about."""
+    from mmpo_jax.train import make_trainer
+
+    runs = int(jax.tree.leaves(hps)[0].shape[0])
+    trainer = make_trainer(static, env)
+    keys = jax.vmap(jax.random.PRNGKey)(jnp.arange(seed, seed + runs))
+    states = _block(jax.jit(jax.vmap(trainer.init))(hps, keys))
+    collect = jax.jit(jax.vmap(lambda st, hp: trainer.collect(st, hp, st.key)[2]))
+    update = jax.jit(jax.vmap(lambda st, b, hp: trainer.algorithm.update(st.algo, b, hp, st.key, 0.0)[0]))
+    t0 = time.perf_counter()
+    collect_c = collect.lower(states, hps).compile()
+    collect_compile_s = time.perf_counter() - t0
+    batch = _block(collect_c(states, hps))
+    t0 = time.perf_counter()
+    update_c = update.lower(states, batch, hps).compile()
+    update_compile_s = time.perf_counter() - t0
+    return {"collect": collect_c, "update": update_c, "states": states, "batch": batch, "hps": hps,
+            "collect_compile_s": collect_compile_s, "update_compile_s": update_compile_s,
+            "update_kernels": hlo_kernel_count(update_c)}
+
+
+def measure_split(prep, repeats):
+    """Best of `repeats` steady calls of each half (after one warm-up call each), in seconds."""
+    out = {"collect_compile_s": prep["collect_compile_s"], "update_compile_s": prep["update_compile_s"],
+           "update_kernels": prep["update_kernels"]}
+    for name, args in (("collect", (prep["states"], prep["hps"])),
+                       ("update", (prep["states"], prep["batch"], prep["hps"]))):
+        fn = prep[name]
+        _block(fn(*args))
+        times = []
+        for _ in range(max(repeats, 1)):
+            t0 = time.perf_counter()
+            _block(fn(*args))
+            times.append(time.perf_counter() - t0)
+        out[f"{name}_s"] = min(times)
+    return out
+
+
 def prepare_raw(env, batch, steps, seed=0):
     """Initial batch and the compiled raw runner; `lower().compile()` timed as compile_s."""
     key = _key(seed)
@@ -1059,6 +1128,8 @@ def prepare_train_task(flags, task):
                 "train": prepare_training(static, env, run_hparams(static.algo, row["runs"]), row["iterations"])}
         if flags["inner"] == "1" and hasattr(env, "brax_env"):
             prep["inner"] = prepare_inner_raw(env, row["batch"], row["sequential_env_steps"])
+        if flags["split"] == "1":
+            prep["split"] = prepare_split(static, env, run_hparams(static.algo, row["runs"]))
         row["prepare_s"] = time.perf_counter() - t0
         return row, prep
     except Exception as err:  # recorded; the other tasks go on
@@ -1089,6 +1160,10 @@ def measure_train_task(flags, row, prep):
                     "compiles_in_steady_calls": tr["compiles_in_steady_calls"],
                     "ratio": tr["sps"] / raw["sps"], "train_s_per_iteration": tr["best_s"] / n,
                     "env_share_est": min(1.0, raw["best_s"] / tr["best_s"])})
+        if "split" in prep:
+            sp = measure_split(prep["split"], repeats)
+            row.update({f"split_{k}": v for k, v in sp.items()})
+            row["split_update_share"] = sp["update_s"] / (sp["collect_s"] + sp["update_s"])
     except Exception as err:
         row["error"] = f"{type(err).__name__}: {err}"[:2000]
     return row

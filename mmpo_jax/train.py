@@ -53,6 +53,7 @@ class Trainer(NamedTuple):
     init: Callable
     run: Callable
     iteration: Callable
+    collect: Callable  # (state, hparams, key) -> (collector, traj, Batch): an iteration's first half
 
 
 def _flat(x: jax.Array) -> jax.Array:
@@ -104,12 +105,16 @@ def make_trainer(static: StaticConfig, env=None, algorithm: base.Algorithm | Non
                           collector=rollout.init_collector(env, k_env, static.num_envs),
                           key=k_run, iteration=jnp.zeros((), jnp.int32), nan=jnp.zeros((), bool))
 
-    def iteration(state: TrainState, hp: Hyperparams) -> tuple[TrainState, dict]:
-        key, k_roll, k_upd = jax.random.split(state.key, 3)
-        collector, traj = rollout.collect(env, nets, state.algo.policy, state.collector, k_roll, hp.gamma,
+    def collect(state: TrainState, hp: Hyperparams, key: jax.Array):
+        """The first half of an iteration: T steps with pi_old, GAE -> (collector, traj, Batch [T])."""
+        collector, traj = rollout.collect(env, nets, state.algo.policy, state.collector, key, hp.gamma,
                                           static.rollout_length, static.normalize_obs, static.scale_reward,
                                           static.clip_actions)
-        batch = make_batch(nets, state.algo, traj, hp)
+        return collector, traj, make_batch(nets, state.algo, traj, hp)
+
+    def iteration(state: TrainState, hp: Hyperparams) -> tuple[TrainState, dict]:
+        key, k_roll, k_upd = jax.random.split(state.key, 3)
+        collector, traj, batch = collect(state, hp, k_roll)
         progress = state.iteration.astype(jnp.float32) / n_iter
         algo, info = algorithm.update(state.algo, batch, hp, k_upd, progress)
 
@@ -131,7 +136,7 @@ def make_trainer(static: StaticConfig, env=None, algorithm: base.Algorithm | Non
     def run(state: TrainState, hp: Hyperparams, num_iterations: int) -> tuple[TrainState, dict]:
         return jax.lax.scan(lambda s, _: iteration(s, hp), state, None, length=num_iterations)
 
-    return Trainer(static, env, nets, algorithm, init, run, iteration)
+    return Trainer(static, env, nets, algorithm, init, run, iteration, collect)
 
 
 def make_train(static: StaticConfig, env=None, algorithm: base.Algorithm | None = None) -> Callable:

@@ -225,3 +225,23 @@ def test_table3_4_total_is_measured_only_when_every_task_ran_in_this_call():
     doc = _Doc(earlier)
     bench._set_table3_4_total(flags, doc, [(j, r, True) for j, r, _ in fresh], 7, 7, 10 ** 6, 4.0, True, "/r")
     assert doc.doc["table3_4"]["_total"] == {"table3_4_wall_s": 404.0, "measured": True}  # kept, not 4 s
+
+
+def test_train_split_times_collect_and_update_apart(tmp_path):
+    out = str(tmp_path)
+    bench.main(["train", "tasks=point_mass", "split=1", f"out={out}", *TINY_TRAIN])
+    row = _load(out)["train"]["point_mass"]
+    assert "error" not in row, row.get("error")
+    assert row["split_collect_s"] > 0 and row["split_update_s"] > 0
+    assert row["split_update_share"] == pytest.approx(
+        row["split_update_s"] / (row["split_collect_s"] + row["split_update_s"]))
+    k = row["split_update_kernels"]
+    assert k["fusions"] > 0 and k["while_loops"] >= 2  # the epoch scan and the minibatch scan
+    md = open(os.path.join(out, "cpu-throughput.md")).read()
+    assert "an iteration's halves" in md and "| point_mass |" in md.split("an iteration's halves")[1]
+
+
+def test_hlo_kernel_count_counts_fusions_of_an_update():
+    f = jax.jit(lambda x, y: jnp.tanh(x @ y) * 2.0 + jnp.exp(x).sum())
+    k = bench.hlo_kernel_count(f.lower(jnp.ones((4, 4)), jnp.ones((4, 4))).compile())
+    assert k["fusions"] >= 1 and k["while_loops"] == 0
