@@ -80,6 +80,8 @@ Flags of train / brax_ppo / table3_4
   run directory <runs_dir>/<P>/<T>__<A>), queued behind them at the same concurrency, so the GPU
   never holds more than `concurrency` sweeps: Table 3.4's wall (the time its last task ended) is
   measured under the same load as without them. Their rows go to the `presets` section.
+  An entry `P@T1+T2` runs preset P on those tasks only (instead of `tasks`), e.g.
+  `presets=table3.3,fig4.2@inverted_double_pendulum`.
   concurrency_after (0 = concurrency): the number of sweeps at a time once Table 3.4's have all ended.
 - runs_dir: where the sweeps' run directories go (default: a temporary folder); a later call with the
   same runs_dir resumes them from their checkpoints. mps (0): 1 starts an MPS daemon for the sweeps
@@ -1480,15 +1482,22 @@ def protocol_jobs(flags, root):
     `<preset>/<task>/<algo>`, run dir <root>/<preset>/<task>__<algo>)."""
     from experiments import presets as presets_lib
 
-    names = [p for p in flags["presets"].split(",") if p]
+    entries = [p for p in flags["presets"].split(",") if p]
+    names = [p.split("@")[0] for p in entries]
     bad = [p for p in names if p not in presets_lib.PRESETS]
     if bad or not names:
-        raise SystemExit(f"bad presets={flags['presets']!r}; valid choices: {', '.join(presets_lib.PRESETS)}")
+        raise SystemExit(f"bad presets={flags['presets']!r}; valid choices: {', '.join(presets_lib.PRESETS)}"
+                         " (each optionally @task+task)")
     tasks = task_list(flags["tasks"])
     jobs = []
-    for name in names:
+    for entry, name in zip(entries, names):
         preset = presets_lib.PRESETS[name]
-        for task in tasks:
+        own = entry.split("@")[1].split("+") if "@" in entry else None
+        unknown = [t for t in own or () if t not in envs.NAMES]
+        if unknown or own == [""]:
+            raise SystemExit(f"bad task {unknown[0] if unknown else ''!r} in presets entry {entry!r}; "
+                             f"valid tasks: {', '.join(envs.NAMES)}")
+        for task in own or tasks:
             if name == "table3.4":
                 out = os.path.join(root, task)
                 jobs.append({"section": "table3_4", "key": task, "task": task, "out": out,
