@@ -31,7 +31,7 @@ from experiments.presets import THESIS_IDS, THESIS_TASKS
 PLOTS = (  # metric, file, y label, title
     ("episode_return", "returns.png", "episode return (raw reward sum)", "Average return during training"),
     ("entropy", "entropy.png", "policy entropy (nats)", "Policy entropy"),
-    ("kl", "kl.png", "mean KL(new || old) per iteration (nats)", "KL divergence of each update"),
+    ("kl", "kl.png", "mean KL(new || old) per iteration (nats, log)", "KL divergence of each update"),
 )
 
 
@@ -312,6 +312,15 @@ def _kl_bound(g: dict, c: int) -> float | None:
     return None
 
 
+def _log_kl_axis(ax, floor: float = 1e-4) -> None:
+    """Log y-axis for a KL panel, bottom at the smallest positive value drawn but not below `floor`
+    (a curve that falls further, e.g. PPO's with its annealed lr, leaves the panel at the bottom)."""
+    ys = [y for line in ax.get_lines() for y in np.asarray(line.get_ydata(), float) if np.isfinite(y) and y > 0]
+    ax.set_yscale("log")
+    if ys:
+        ax.set_ylim(bottom=max(min(ys) / 2, floor))
+
+
 def plot_metric(data, metric: str, path: str, ylabel: str, title: str) -> str | None:
     import matplotlib
     matplotlib.use("Agg")
@@ -341,11 +350,14 @@ def plot_metric(data, metric: str, path: str, ylabel: str, title: str) -> str | 
                 note = "" if not bad else (" (NaN: not drawn)" if bad == n else f" ({bad}/{n} seeds NaN)")
                 ax.plot(x, m, color=colors[lab], label=lab + note, lw=1.5,
                         marker="o" if len(x) <= 30 else None, ms=3)  # short runs: show the points
-                ax.fill_between(x, m - s, m + s, color=colors[lab], alpha=0.2, lw=0)
+                lo = np.maximum(m - s, m / 10) if metric == "kl" else m - s  # log axis: no band below 0
+                ax.fill_between(x, lo, m + s, color=colors[lab], alpha=0.2, lw=0)
                 bound = _kl_bound(g, c) if metric == "kl" else None
                 if bound is not None:
                     ax.axhline(bound, color=colors[lab], ls="--", lw=0.9)
         ax.set_xlim(left=0)
+        if metric == "kl":  # a KL is >= 0 and spans decades (PPO's anneals towards 0): log axis
+            _log_kl_axis(ax)
         ax.set_title(task_name(task))
         ax.set_xlabel("environment steps")
         if i % ncols == 0:  # same quantity in every panel: label the first column only

@@ -125,3 +125,21 @@ def test_notebook_runs_on_a_run_directory(tmp_path, monkeypatch):
             src = "".join(c["source"]).replace('RUN_DIRS = ["runs/quick"]', f"RUN_DIRS = [{d!r}]")
             exec(compile(src, "explore_run.ipynb", "exec"), g)
     assert g["data"]["tasks"] == ["hopper"]
+
+
+def test_kl_panels_use_a_log_axis_with_a_floor():
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots()
+    ax.plot([0, 1, 2], [0.02, 0.01, 0.0])     # a KL that anneals to 0 (PPO)
+    ax.plot([0, 1, 2], [0.015, 0.02, 0.3])     # one that escapes its bound
+    report._log_kl_axis(ax)
+    assert ax.get_yscale() == "log" and ax.get_ylim()[0] == pytest.approx(0.005)
+    fig2, ax2 = plt.subplots()
+    ax2.plot([0, 1], [1e-9, 1e-2])
+    report._log_kl_axis(ax2)
+    assert ax2.get_ylim()[0] == pytest.approx(1e-4)  # not below the floor
+    plt.close(fig)
+    plt.close(fig2)
