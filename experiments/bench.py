@@ -64,7 +64,8 @@ Flags of train / brax_ppo / table3_4
   default), inner (1: also time brax's own env.step without our time limit / auto-reset),
   split (1: also time an iteration's two halves apart, collect + GAE and the algorithm's update, each
   its own compiled program over the same R runs, and count the update program's kernels; see
-  `prepare_split`),
+  `prepare_split`), profile (1, with split: one update call under jax.profiler.trace, its
+  perfetto trace kept in <out>/profile-<task>/ and summarised per process, `profile_call`),
   compile_workers (0: compile then time, task by task; K: K threads compile the train tasks
   while the main thread times what is ready: far shorter wall time; every row then records
   `background_compiles`, the compiles running beside its timing), early_compiles (1: start
@@ -98,8 +99,10 @@ Results are rewritten after every measurement, so a run killed by a time limit k
 from __future__ import annotations
 
 import datetime
+import glob
 import itertools
 import json
+import math
 import os
 import platform
 import re
@@ -148,6 +151,7 @@ DEFAULTS = {
     "learner_unroll": "",
     "inner": "0",
     "split": "0",
+    "profile": "0",
     "ppo_task": "halfcheetah",
     "ppo_envs": "2048",
     "ppo_unroll": "20",
@@ -644,13 +648,19 @@ def throughput_markdown(doc):
         if split:
             out += ["", "### an iteration's halves, timed apart (split=1)", "",
                     "| task | train ms/iteration | collect + GAE ms | update ms | update share | "
-                    "update kernels (fusions / custom calls) | update compile s |", "|---|---:|---:|---:|---:|---|---:|"]
+                    "update kernels (fusions / custom calls) | update compile s | profiled update |",
+                    "|---|---:|---:|---:|---:|---|---:|---|"]
             for task, r in split.items():
                 k = r.get("split_update_kernels", {})
+                prof = r.get("split_update_profile") or {}
+                dev = [(n, v) for n, v in prof.items() if isinstance(v, dict) and ("GPU" in n or "device" in n)]
+                prof_txt = prof.get("error", "")[:60] if "error" in prof else "; ".join(
+                    f"{n}: {v['events']} events, busy {v['busy_ms']:.1f} of {v['span_ms']:.1f} ms"
+                    for n, v in (dev or list(prof.items()))[:2])
                 out.append(f"| {task} | {_f(1e3 * r.get('train_s_per_iteration', float('nan')), '.1f')} | "
                            f"{_f(1e3 * r['split_collect_s'], '.1f')} | {_f(1e3 * r['split_update_s'], '.1f')} | "
                            f"{_f(r.get('split_update_share'), '.2f')} | {k.get('fusions', '')} / "
-                           f"{k.get('custom_calls', '')} | {_f(r.get('split_update_compile_s'), '.1f')} |")
+                           f"{k.get('custom_calls', '')} | {_f(r.get('split_update_compile_s'), '.1f')} | {prof_txt} |")
     ppo = [(sec, t, r) for sec in ("brax_ppo", "brax_ppo_brax_solver", "ours_ppo_same_config")
            for t, r in doc.get(sec, {}).items()]
     if ppo:
@@ -1031,6 +1041,48 @@ def measure_split(prep, repeats):
     return out
 
 
+def profile_call(fn, args, trace_dir: str) -> dict:
+    """One call of `fn(*args)` under `jax.profiler.trace` (perfetto JSON kept in `trace_dir`),
+    summarised per profiled process: events, busy time (union of the events' intervals) and span
+    (first start to last end), in ms. On a GPU the device process's events are its kernels, so
+    busy / span says whether the call is bound by kernel work or by the gaps between launches."""
+    import gzip
+
+    with jax.profiler.trace(trace_dir, create_perfetto_trace=True):
+        _block(fn(*args))
+    paths = glob.glob(os.path.join(trace_dir, "**", "perfetto_trace.json.gz"), recursive=True)
+    if not paths:
+        return {"error": f"no perfetto trace under {trace_dir}"}
+    path = max(paths, key=os.path.getmtime)
+    with gzip.open(path) as f:
+        doc = json.load(f)
+    for other in glob.glob(os.path.join(os.path.dirname(path), "*")):  # keep the perfetto trace only
+        if other != path:
+            os.remove(other)
+    return summarize_trace(doc["traceEvents"] if isinstance(doc, dict) else doc)
+
+
+def summarize_trace(events: list[dict]) -> dict:
+    """Chrome/perfetto trace events -> {process name: {events, busy_ms, span_ms}} ('X' events only)."""
+    names = {e["pid"]: e["args"]["name"] for e in events
+             if e.get("ph") == "M" and e.get("name") == "process_name" and "pid" in e}
+    spans: dict[str, list[tuple[float, float]]] = {}
+    for e in events:
+        if e.get("ph") == "X" and "ts" in e:
+            spans.setdefault(names.get(e.get("pid"), str(e.get("pid"))), []).append(
+                (float(e["ts"]), float(e["ts"]) + float(e.get("dur", 0.0))))
+    out = {}
+    for proc, iv in spans.items():
+        iv.sort()
+        busy, end = 0.0, -math.inf
+        for a, b in iv:
+            if b > end:
+                busy += b - max(a, end)
+                end = b
+        out[proc] = {"events": len(iv), "busy_ms": busy / 1e3, "span_ms": (end - iv[0][0]) / 1e3}
+    return out
+
+
 def prepare_raw(env, batch, steps, seed=0):
     """Initial batch and the compiled raw runner; `lower().compile()` timed as compile_s."""
     key = _key(seed)
@@ -1125,7 +1177,7 @@ def prepare_train_task(flags, task):
         else:
             env = envs.make(task, episode_length=static.episode_length, ls_iterations=row["ls_iterations"])
         row["opt"] = _opt(env)
-        prep = {"env": env,
+        prep = {"env": env, "task": task,
                 "raw": prepare_raw(env, row["batch"], row["sequential_env_steps"]),
                 "train": prepare_training(static, env, run_hparams(static.algo, row["runs"]), row["iterations"])}
         if flags["inner"] == "1" and hasattr(env, "brax_env"):
@@ -1165,6 +1217,14 @@ def measure_train_task(flags, row, prep):
         if "split" in prep:
             sp = measure_split(prep["split"], repeats)
             row.update({f"split_{k}": v for k, v in sp.items()})
+            if flags["profile"] == "1":
+                sp_prep = prep["split"]
+                try:
+                    row["split_update_profile"] = profile_call(
+                        sp_prep["update"], (sp_prep["states"], sp_prep["batch"], sp_prep["hps"]),
+                        os.path.join(flags["out"], f"profile-{prep['task']}"))
+                except Exception as err:  # the profile is extra: its failure must not lose the timings
+                    row["split_update_profile"] = {"error": f"{type(err).__name__}: {err}"[:500]}
             row["split_update_share"] = sp["update_s"] / (sp["collect_s"] + sp["update_s"])
     except Exception as err:
         row["error"] = f"{type(err).__name__}: {err}"[:2000]

@@ -237,7 +237,7 @@ def test_table3_4_total_is_measured_only_when_every_task_ran_in_this_call():
 
 def test_train_split_times_collect_and_update_apart(tmp_path):
     out = str(tmp_path)
-    bench.main(["train", "tasks=point_mass", "split=1", f"out={out}", *TINY_TRAIN])
+    bench.main(["train", "tasks=point_mass", "split=1", "profile=1", f"out={out}", *TINY_TRAIN])
     row = _load(out)["train"]["point_mass"]
     assert "error" not in row, row.get("error")
     assert row["split_collect_s"] > 0 and row["split_update_s"] > 0
@@ -245,6 +245,11 @@ def test_train_split_times_collect_and_update_apart(tmp_path):
         row["split_update_s"] / (row["split_collect_s"] + row["split_update_s"]))
     k = row["split_update_kernels"]
     assert k["fusions"] > 0 and k["while_loops"] >= 2  # the epoch scan and the minibatch scan
+    prof = row["split_update_profile"]
+    assert "error" not in prof, prof
+    host = [v for k, v in prof.items() if "CPU" in k]
+    assert host and host[0]["events"] > 0 and 0 < host[0]["busy_ms"] <= host[0]["span_ms"] + 1e-9
+    assert os.path.isdir(os.path.join(out, "profile-point_mass"))
     md = open(os.path.join(out, "cpu-throughput.md")).read()
     assert "an iteration's halves" in md and "| point_mass |" in md.split("an iteration's halves")[1]
 
@@ -253,3 +258,14 @@ def test_hlo_kernel_count_counts_fusions_of_an_update():
     f = jax.jit(lambda x, y: jnp.tanh(x @ y) * 2.0 + jnp.exp(x).sum())
     k = bench.hlo_kernel_count(f.lower(jnp.ones((4, 4)), jnp.ones((4, 4))).compile())
     assert k["fusions"] >= 1 and k["while_loops"] == 0
+
+
+def test_summarize_trace_unions_overlapping_events_per_process():
+    ev = [{"ph": "M", "pid": 1, "name": "process_name", "args": {"name": "/device:GPU:0"}},
+          {"ph": "X", "pid": 1, "ts": 0.0, "dur": 10.0}, {"ph": "X", "pid": 1, "ts": 5.0, "dur": 10.0},
+          {"ph": "X", "pid": 1, "ts": 100.0, "dur": 20.0}, {"ph": "X", "pid": 2, "ts": 0.0, "dur": 1.0},
+          {"ph": "M", "pid": 2, "name": "thread_name", "args": {"name": "t"}}]
+    out = bench.summarize_trace(ev)
+    gpu = out["/device:GPU:0"]
+    assert gpu["events"] == 3 and gpu["busy_ms"] == pytest.approx(0.035) and gpu["span_ms"] == pytest.approx(0.12)
+    assert out["2"]["events"] == 1  # a process without a name keeps its pid
