@@ -5,7 +5,9 @@
 
 Reads `config.json`, `results.json` and `metrics.npz` (experiments/runner.py writes them) and writes
 `summary.md`, `summary.csv`, `normalized.csv` (grids: Table 3.3-style score) and `plots/returns.png`,
-`plots/entropy.png`, `plots/kl.png` (one panel per task, mean over seeds with the std shaded).
+`plots/entropy.png`, `plots/kl.png` (one panel per task, mean over seeds with the std shaded; KL on a
+log axis), and for an f-PPO alpha grid with 0.5 and mirrored pairs (fig4.2) also
+`plots/returns_alpha_pairs.png` and `plots/entropy_alpha_pairs.png` in the thesis' Fig. 4.2 layout.
 
 Conventions: scores are means over the seeds whose run stayed finite (a NaN run is reported, not
 averaged); std is the population std over those seeds (ddof=0). Normalised score per task:
@@ -321,6 +323,67 @@ def _log_kl_axis(ax, floor: float = 1e-4) -> None:
         ax.set_ylim(bottom=max(min(ys) / 2, floor))
 
 
+def alpha_pairs(alphas) -> list[tuple[float, float]]:
+    """The pairs (a, 1 - a) of alpha-divergences mirrored about 0.5 (Fig. 4.2's columns), the most
+    extreme first; empty unless 0.5, the centre every panel is drawn against, is among `alphas`."""
+    alphas = {float(a) for a in alphas}
+    if 0.5 not in alphas:
+        return []
+    pairs = [(a, 1.0 - a) for a in alphas if a < 0.5 and (1.0 - a) in alphas]
+    return sorted(pairs, key=lambda p: p[0])
+
+
+def plot_alpha_pairs(data, metric: str, path: str, ylabel: str, title: str) -> str | None:
+    """Fig. 4.2's layout for an f-PPO alpha grid: a row per task, a column per mirrored pair
+    (a, 1 - a), each panel the pair and alpha = 0.5, mean over seeds with the std shaded.
+    None when no f-PPO group has 0.5 and a mirrored pair among its points."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    groups = [g for g in data["groups"] if g["algo"] == "fppo" and metric in g["metrics"]
+              and all("alpha" in p for p in g["points"])]
+    pairs = alpha_pairs(p["alpha"] for g in groups for p in g["points"])
+    tasks = [t for t in data["tasks"] if any(g["task"] == t for g in groups)]
+    if not pairs or not tasks:
+        return None
+    shown = sorted({a for pair in pairs for a in pair} | {0.5})
+    cmap = plt.get_cmap("tab10")
+    colors = {a: cmap(i % cmap.N) for i, a in enumerate(shown)}
+    fig, axes = plt.subplots(len(tasks), len(pairs), figsize=(4.4 * len(pairs), 2.7 * len(tasks) + 1.0),
+                             squeeze=False)
+    for r, task in enumerate(tasks):
+        for col, pair in enumerate(pairs):
+            ax = axes[r, col]
+            for g in (g for g in groups if g["task"] == task):
+                for c, p in enumerate(g["points"]):
+                    a = float(p["alpha"])
+                    if a not in (*pair, 0.5):
+                        continue
+                    x, m, sd, _ = curve(g, c, metric)
+                    ax.plot(x, m, color=colors[a], lw=1.3, label=f"alpha={a:g}")
+                    ax.fill_between(x, m - sd, m + sd, color=colors[a], alpha=0.18, lw=0)
+            ax.set_xlim(left=0)
+            ax.ticklabel_format(axis="x", style="sci", scilimits=(0, 0))
+            ax.grid(alpha=0.3)
+            ax.legend(fontsize=8, loc="best", frameon=False)
+            if r == 0:
+                ax.set_title(f"alpha = {pair[0]:g} vs {pair[1]:g} (and 0.5)")
+            if col == 0:
+                ax.set_ylabel(f"{task_name(task)}\n{ylabel}", fontsize=9)
+            if r == len(tasks) - 1:
+                ax.set_xlabel("environment steps")
+    fig.suptitle(f"{title}{' (' + data['preset'] + ')' if data['preset'] else ''}: mirrored alpha pairs "
+                 "against alpha = 0.5 (the thesis' Fig. 4.2 layout); mean over seeds, shaded ± 1 std", fontsize=12)
+    fig.tight_layout(rect=(0, 0, 1, 0.97))
+    os.makedirs(os.path.dirname(path), exist_ok=True)
+    tmp = path + ".tmp.png"
+    fig.savefig(tmp, dpi=100)
+    plt.close(fig)
+    os.replace(tmp, path)
+    return path
+
+
 def plot_metric(data, metric: str, path: str, ylabel: str, title: str) -> str | None:
     import matplotlib
     matplotlib.use("Agg")
@@ -405,6 +468,11 @@ def write_report(run_dir: str | list[str], out: str | None = None) -> list[str]:
         p = plot_metric(data, metric, os.path.join(out, "plots", fname), ylabel, title)
         if p:
             paths.append(p)
+        if metric != "kl":  # f-PPO alpha grids: also Fig. 4.2's pairs layout
+            p = plot_alpha_pairs(data, metric, os.path.join(out, "plots", fname.replace(".png", "_alpha_pairs.png")),
+                                 ylabel, title)
+            if p:
+                paths.append(p)
     if len(dirs) > 1 or os.path.abspath(out) != os.path.abspath(dirs[0]):
         paths += copy_configs(dirs, out)
     return paths

@@ -143,3 +143,22 @@ def test_kl_panels_use_a_log_axis_with_a_floor():
     assert ax2.get_ylim()[0] == pytest.approx(1e-4)  # not below the floor
     plt.close(fig)
     plt.close(fig2)
+
+
+def test_alpha_pairs_mirror_about_one_half():
+    assert report.alpha_pairs([-4, 5, -1, 2, 0, 1, 0.5]) == [(-4.0, 5.0), (-1.0, 2.0), (0.0, 1.0)]
+    assert report.alpha_pairs([-1, 2, 0]) == []          # no centre 0.5: no Fig. 4.2 panels
+    assert report.alpha_pairs([0.5, -1, 1]) == []        # -1's mirror (2) is missing
+
+
+def test_fig4_2_pairs_plot_only_for_an_fppo_alpha_grid(tmp_path):
+    d = fake_run(str(tmp_path / "r"), ["hopper"], SAMPLED, RANDOM)
+    data = report.load([d])
+    out = str(tmp_path / "p.png")
+    assert report.plot_alpha_pairs(data, "episode_return", out, "return", "t") is None  # MMPO: no pairs
+    (g,) = data["groups"]
+    g["algo"], g["points"] = "fppo", [{"alpha": 0.5}, {"alpha": -1.0}, {"alpha": 2.0}]
+    g["labels"] = ["f-PPO (alpha=0.5)", "f-PPO (alpha=-1)", "f-PPO (alpha=2)"]
+    g["metrics"] = {k: np.concatenate([v, v[:1]]) for k, v in g["metrics"].items()}
+    g["nan"] = np.concatenate([np.asarray(g["nan"]), np.asarray(g["nan"])[:1]])
+    assert report.plot_alpha_pairs(data, "episode_return", out, "return", "t") == out and os.path.getsize(out) > 0
