@@ -989,10 +989,10 @@ def time_training(static, env, hps, iterations, repeats, seed=0):
 
 
 def hlo_kernel_count(compiled) -> dict[str, int]:
-    """Kernel-launching instructions in a compiled program's optimised HLO text, counted once each
-    (a while body's kernels count once, not per trip): fusions, custom calls (e.g. cuBLAS gemms)
-    and everything else at the top level of a computation is not counted. A proxy for the
-    per-step launch cost on a GPU; on a CPU the fusion decisions differ."""
+    """Fusion and custom-call instructions (e.g. cuBLAS gemms) and while loops in a compiled program's
+    optimised HLO text, each counted once (a while body's kernels once, not per trip); other
+    instructions are not counted. A proxy for the per-step launch cost on a GPU; on a CPU the fusion
+    decisions differ."""
     text = compiled.as_text() or ""
     return {"fusions": len(re.findall(r"= [^=]*\bfusion\(", text)),
             "custom_calls": len(re.findall(r"\bcustom-call\(", text)),
