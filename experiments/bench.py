@@ -1553,10 +1553,11 @@ def protocol_jobs(flags, root):
     for entry, name in zip(entries, names):
         preset = presets_lib.PRESETS[name]
         own = entry.split("@")[1].split("+") if "@" in entry else None
-        unknown = [t for t in own or () if t not in envs.NAMES]
+        valid = (*envs.NAMES, *envs.TOY_NAMES)
+        unknown = [t for t in own or () if t not in valid]
         if unknown or own == [""]:
             raise SystemExit(f"bad task {unknown[0] if unknown else ''!r} in presets entry {entry!r}; "
-                             f"valid tasks: {', '.join(envs.NAMES)}")
+                             f"valid tasks: {', '.join(valid)}")
         for task in own or tasks:
             if name == "table3.4":
                 out = os.path.join(root, task)

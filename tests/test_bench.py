@@ -200,6 +200,8 @@ def test_protocol_jobs_queue_table3_4_first_then_one_sweep_per_preset_task_and_g
     _, own = bench.parse_flags(["table3_4", "tasks=swimmer", "presets=fig3.6,fig4.2@reacher+hopper"])
     assert [j["key"] for j in bench.protocol_jobs(own, "/r")] == [
         "fig3.6/swimmer/mmpo", "fig3.6/swimmer/trpo", "fig3.6/swimmer/ppo", "fig4.2/reacher/fppo", "fig4.2/hopper/fppo"]
+    _, toy = bench.parse_flags(["table3_4", "presets=table3.3@point_mass"])
+    assert [j["key"] for j in bench.protocol_jobs(toy, "/r")] == ["table3.3/point_mass/mmpo"]
     for entry in ("fig4.2@hoper", "fig4.2@"):
         _, bad = bench.parse_flags(["table3_4", f"presets={entry}"])
         with pytest.raises(SystemExit, match="bad task.*valid tasks"):
