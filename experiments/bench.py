@@ -939,6 +939,13 @@ def run_hparams(algo, runs):
     return jax.tree.map(lambda *x: jnp.stack(x), *hps)
 
 
+def _init_states(trainer, hps, seed=0):
+    """The R runs' initial TrainStates (hps has a leading axis R; run i gets PRNGKey(seed + i))."""
+    runs = int(jax.tree.leaves(hps)[0].shape[0])
+    keys = jax.vmap(jax.random.PRNGKey)(jnp.arange(seed, seed + runs))
+    return _block(jax.jit(jax.vmap(trainer.init))(hps, keys))
+
+
 def prepare_training(static, env, hps, iterations, seed=0):
     """Init states and the compiled `jit(vmap(trainer.run))` over R runs (hps has a leading axis R).
 
@@ -949,9 +956,8 @@ def prepare_training(static, env, hps, iterations, seed=0):
 
     runs = int(jax.tree.leaves(hps)[0].shape[0])
     trainer = make_trainer(static, env)
-    keys = jax.vmap(jax.random.PRNGKey)(jnp.arange(seed, seed + runs))
     t0 = time.perf_counter()
-    states = _block(jax.jit(jax.vmap(trainer.init))(hps, keys))
+    states = _init_states(trainer, hps, seed)
     init_s = time.perf_counter() - t0
     run = jax.jit(jax.vmap(trainer.run, (0, 0, None)), static_argnums=2)
     t0 = time.perf_counter()
@@ -1006,10 +1012,8 @@ def prepare_split(static, env, hps, seed=0):
     metrics; `update_s` is the learner's fixed cost that issue 6's target 1 is about."""
     from mmpo_jax.train import make_trainer
 
-    runs = int(jax.tree.leaves(hps)[0].shape[0])
     trainer = make_trainer(static, env)
-    keys = jax.vmap(jax.random.PRNGKey)(jnp.arange(seed, seed + runs))
-    states = _block(jax.jit(jax.vmap(trainer.init))(hps, keys))
+    states = _init_states(trainer, hps, seed)
     collect = jax.jit(jax.vmap(lambda st, hp: trainer.collect(st, hp, st.key)[2]))
     update = jax.jit(jax.vmap(lambda st, b, hp: trainer.algorithm.update(st.algo, b, hp, st.key, 0.0)[0]))
     t0 = time.perf_counter()
@@ -1177,13 +1181,14 @@ def prepare_train_task(flags, task):
         else:
             env = envs.make(task, episode_length=static.episode_length, ls_iterations=row["ls_iterations"])
         row["opt"] = _opt(env)
+        hps = run_hparams(static.algo, row["runs"])
         prep = {"env": env, "task": task,
                 "raw": prepare_raw(env, row["batch"], row["sequential_env_steps"]),
-                "train": prepare_training(static, env, run_hparams(static.algo, row["runs"]), row["iterations"])}
+                "train": prepare_training(static, env, hps, row["iterations"])}
         if flags["inner"] == "1" and hasattr(env, "brax_env"):
             prep["inner"] = prepare_inner_raw(env, row["batch"], row["sequential_env_steps"])
         if flags["split"] == "1":
-            prep["split"] = prepare_split(static, env, run_hparams(static.algo, row["runs"]))
+            prep["split"] = prepare_split(static, env, hps)
         row["prepare_s"] = time.perf_counter() - t0
         return row, prep
     except Exception as err:  # recorded; the other tasks go on

@@ -323,6 +323,18 @@ def _log_kl_axis(ax, floor: float = 1e-4) -> None:
         ax.set_ylim(bottom=max(min(ys) / 2, floor))
 
 
+def _save_figure(fig, path: str, dpi: int) -> str:
+    """Write `fig` as PNG atomically (tmp file + rename), close it, return `path`."""
+    import matplotlib.pyplot as plt
+
+    os.makedirs(os.path.dirname(path), exist_ok=True)
+    tmp = path + ".tmp.png"
+    fig.savefig(tmp, dpi=dpi)
+    plt.close(fig)
+    os.replace(tmp, path)
+    return path
+
+
 def alpha_pairs(alphas) -> list[tuple[float, float]]:
     """The pairs (a, 1 - a) of alpha-divergences mirrored about 0.5 (Fig. 4.2's columns), the most
     extreme first; empty unless 0.5, the centre every panel is drawn against, is among `alphas`."""
@@ -376,12 +388,7 @@ def plot_alpha_pairs(data, metric: str, path: str, ylabel: str, title: str) -> s
     fig.suptitle(f"{title}{' (' + data['preset'] + ')' if data['preset'] else ''}: mirrored alpha pairs "
                  "against alpha = 0.5 (the thesis' Fig. 4.2 layout); mean over seeds, shaded ± 1 std", fontsize=12)
     fig.tight_layout(rect=(0, 0, 1, 0.97))
-    os.makedirs(os.path.dirname(path), exist_ok=True)
-    tmp = path + ".tmp.png"
-    fig.savefig(tmp, dpi=100)
-    plt.close(fig)
-    os.replace(tmp, path)
-    return path
+    return _save_figure(fig, path, dpi=100)
 
 
 def plot_metric(data, metric: str, path: str, ylabel: str, title: str) -> str | None:
@@ -442,12 +449,7 @@ def plot_metric(data, metric: str, path: str, ylabel: str, title: str) -> str | 
                  fontsize=13)
     fig.legend(handles, labs, loc="lower center", ncol=min(legend_cols, len(labs)), frameon=False, fontsize=10)
     fig.tight_layout(rect=(0, legend_h / fig.get_figheight(), 1, 0.95))
-    os.makedirs(os.path.dirname(path), exist_ok=True)
-    tmp = path + ".tmp.png"
-    fig.savefig(tmp, dpi=110)
-    plt.close(fig)
-    os.replace(tmp, path)
-    return path
+    return _save_figure(fig, path, dpi=110)
 
 
 # ------------------------------------------------------------------------------------------- write
