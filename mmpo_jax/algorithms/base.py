@@ -52,8 +52,11 @@ class Algorithm(NamedTuple):
 
 
 def adam() -> optax.GradientTransformation:
-    """Adam's moment scaling alone; the traced learning rate is applied in `adam_step`."""
-    return optax.scale_by_adam(eps=ADAM_EPS)
+    """Adam's moment scaling alone; the traced learning rate is applied in `adam_step`.
+
+    `optax.flatten` keeps the moments as one flat vector: the same elementwise arithmetic in one
+    kernel instead of one per parameter leaf (the learner is launch-bound on a GPU)."""
+    return optax.flatten(optax.scale_by_adam(eps=ADAM_EPS))
 
 
 def adam_step(params: Any, grads: Any, opt_state: Any, lr: jax.Array) -> tuple[Any, Any]:
@@ -67,25 +70,30 @@ def normalize_advantages(adv: jax.Array) -> jax.Array:
     return (adv - adv.mean()) / (adv.std() + 1e-8)
 
 
-def take(batch: Batch, idx: jax.Array) -> Batch:
-    """Minibatch `idx` [K] of a flat batch; log_std_old is shared, not indexed."""
-    return batch._replace(**{f: getattr(batch, f)[idx] for f in Batch._fields if f != "log_std_old"})
-
-
-def minibatch_epochs(body: Callable, carry: Any, batch_size: int, minibatch_size: int, epochs: int,
+def minibatch_epochs(body: Callable, carry: Any, data: Any, minibatch_size: int, epochs: int,
                      key: jax.Array, unroll: int = 1) -> tuple[Any, Any]:
-    """Scan `body(carry, idx [K]) -> (carry, info)` over `epochs` shuffled passes of K-sized minibatches.
+    """Scan `body(carry, minibatch) -> (carry, info)` over `epochs` shuffled passes of K-sized minibatches.
 
+    data: a pytree of arrays with a shared leading axis [B]; each epoch gathers it once in a fresh
+    random order and the scan slices K consecutive rows per step (one gather per epoch rather than
+    per minibatch: fewer kernels per step on a GPU, the same minibatches in the same order).
     unroll: minibatch steps per scan iteration (`StaticConfig.learner_unroll`; same arithmetic).
-    Returns the final carry and info stacked to [epochs, batch_size // K].
+    Returns the final carry and info stacked to [epochs, B // K].
     """
+    batch_size = jax.tree.leaves(data)[0].shape[0]
     n_mb = batch_size // minibatch_size
 
     def epoch(c: Any, k: jax.Array) -> tuple[Any, Any]:
-        perm = jax.random.permutation(k, batch_size).reshape(n_mb, minibatch_size)
-        return jax.lax.scan(body, c, perm, unroll=min(unroll, n_mb))
+        perm = jax.random.permutation(k, batch_size)
+        shuffled = jax.tree.map(lambda x: x[perm].reshape((n_mb, minibatch_size) + x.shape[1:]), data)
+        return jax.lax.scan(body, c, shuffled, unroll=min(unroll, n_mb))
 
     return jax.lax.scan(epoch, carry, jax.random.split(key, epochs))
+
+
+def shuffled_fields(batch: Batch) -> Batch:
+    """The Batch fields a minibatch indexes (all but the shared log_std_old, set to None)."""
+    return batch._replace(log_std_old=None)
 
 
 def minibatch_update(minibatch: Callable, static) -> Callable:
@@ -94,9 +102,9 @@ def minibatch_update(minibatch: Callable, static) -> Callable:
 
     def update(state: AlgoState, batch: Batch, hp, key: jax.Array, progress: jax.Array):
         del progress
-        body = lambda s, idx: minibatch(s, take(batch, idx), hp)  # noqa: E731
-        state, info = minibatch_epochs(body, state, batch.obs.shape[0], static.minibatch_size, static.epochs, key,
-                                       static.learner_unroll)
+        body = lambda s, mb: minibatch(s, mb._replace(log_std_old=batch.log_std_old), hp)  # noqa: E731
+        state, info = minibatch_epochs(body, state, shuffled_fields(batch), static.minibatch_size, static.epochs,
+                                       key, static.learner_unroll)
         return state, jax.tree.map(jnp.mean, info)
 
     return update

@@ -56,14 +56,15 @@ def make(static, nets: Networks) -> base.Algorithm:
                                       cg_iters=static.cg_iters, ls_steps=static.ls_steps)
 
     def value_step(state: base.AlgoState, batch: base.Batch, hp, key):
-        def body(carry, idx):
+        def body(carry, mb):
             value, opt_v = carry
-            v_fn = lambda v: losses.value_loss(nets.value(v, batch.obs[idx]), batch.returns[idx])  # noqa: E731
+            obs, returns = mb
+            v_fn = lambda v: losses.value_loss(nets.value(v, obs), returns)  # noqa: E731
             (l_v, _), g = jax.value_and_grad(v_fn, has_aux=True)(value)
             value, opt_v = base.adam_step(value, g, opt_v, hp.lr_value)
             return (value, opt_v), l_v
 
-        (value, opt_v), l_v = base.minibatch_epochs(body, (state.value, state.opt.value), batch.obs.shape[0],
+        (value, opt_v), l_v = base.minibatch_epochs(body, (state.value, state.opt.value), (batch.obs, batch.returns),
                                                     static.value_minibatch, static.value_epochs, key,
                                                     static.learner_unroll)
         return value, opt_v, jnp.mean(l_v)
