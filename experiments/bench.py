@@ -648,7 +648,7 @@ def throughput_markdown(doc):
         if split:
             out += ["", "### an iteration's halves, timed apart (split=1)", "",
                     "| task | train ms/iteration | collect + GAE ms | update ms | update share | "
-                    "update kernels (fusions / custom calls) | update compile s | profiled update |",
+                    "update kernels (fusions / custom calls; per minibatch step) | update compile s | profiled update |",
                     "|---|---:|---:|---:|---:|---|---:|---|"]
             for task, r in split.items():
                 k = r.get("split_update_kernels", {})
@@ -660,7 +660,7 @@ def throughput_markdown(doc):
                 out.append(f"| {task} | {_f(1e3 * r.get('train_s_per_iteration', float('nan')), '.1f')} | "
                            f"{_f(1e3 * r['split_collect_s'], '.1f')} | {_f(1e3 * r['split_update_s'], '.1f')} | "
                            f"{_f(r.get('split_update_share'), '.2f')} | {k.get('fusions', '')} / "
-                           f"{k.get('custom_calls', '')} | {_f(r.get('split_update_compile_s'), '.1f')} | {prof_txt} |")
+                           f"{k.get('custom_calls', '')}; {k.get('step_fusions', '')} / {k.get('step_custom_calls', '')} | {_f(r.get('split_update_compile_s'), '.1f')} | {prof_txt} |")
     ppo = [(sec, t, r) for sec in ("brax_ppo", "brax_ppo_brax_solver", "ours_ppo_same_config")
            for t, r in doc.get(sec, {}).items()]
     if ppo:
@@ -994,15 +994,39 @@ def time_training(static, env, hps, iterations, repeats, seed=0):
     return measure_training(prepare_training(static, env, hps, iterations, seed), repeats)
 
 
+_FUSION = re.compile(r"= [^=]*\bfusion\(")
+_CUSTOM = re.compile(r"\bcustom-call\(")
+
+
+def _hlo_computations(text: str) -> dict[str, str]:
+    """Optimised HLO text -> {computation name: its body's text}."""
+    comps, name, lines = {}, None, []
+    for line in text.splitlines():
+        head = re.match(r"^(?:ENTRY )?%?([\w.\-]+) .*\{$", line)
+        if head:
+            name, lines = head.group(1), []
+        elif line.startswith("}") and name:
+            comps[name], name = "\n".join(lines), None
+        elif name:
+            lines.append(line)
+    return comps
+
+
 def hlo_kernel_count(compiled) -> dict[str, int]:
     """Fusion and custom-call instructions (e.g. cuBLAS gemms) and while loops in a compiled program's
     optimised HLO text, each counted once (a while body's kernels once, not per trip); other
-    instructions are not counted. A proxy for the per-step launch cost on a GPU; on a CPU the fusion
-    decisions differ."""
+    instructions are not counted. `step_fusions` / `step_custom_calls`: those in the body of the while
+    loop with the most trips (for an update, the minibatch step's own kernels, launched once per
+    minibatch; -1 when no loop states its trip count). A proxy for the per-step launch cost on a GPU;
+    on a CPU the fusion decisions differ."""
     text = compiled.as_text() or ""
-    return {"fusions": len(re.findall(r"= [^=]*\bfusion\(", text)),
-            "custom_calls": len(re.findall(r"\bcustom-call\(", text)),
-            "while_loops": len(re.findall(r"\bwhile\(", text))}
+    loops = [(int(n), body) for body, n in
+             re.findall(r"while\(.*?body=%([\w.\-]+).*?known_trip_count\":\{\"n\":\"(\d+)\"", text)]
+    step = _hlo_computations(text).get(max(loops)[1], "") if loops else None
+    return {"fusions": len(_FUSION.findall(text)), "custom_calls": len(_CUSTOM.findall(text)),
+            "while_loops": len(re.findall(r"\bwhile\(", text)),
+            "step_fusions": len(_FUSION.findall(step)) if step is not None else -1,
+            "step_custom_calls": len(_CUSTOM.findall(step)) if step is not None else -1}
 
 
 def prepare_split(static, env, hps, seed=0):

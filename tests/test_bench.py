@@ -247,6 +247,7 @@ def test_train_split_times_collect_and_update_apart(tmp_path):
         row["split_update_s"] / (row["split_collect_s"] + row["split_update_s"]))
     k = row["split_update_kernels"]
     assert k["fusions"] > 0 and k["while_loops"] >= 2  # the epoch scan and the minibatch scan
+    assert 0 < k["step_fusions"] < k["fusions"]  # the minibatch step's own kernels
     prof = row["split_update_profile"]
     assert "error" not in prof, prof
     host = [v for k, v in prof.items() if "CPU" in k]
@@ -259,7 +260,17 @@ def test_train_split_times_collect_and_update_apart(tmp_path):
 def test_hlo_kernel_count_counts_fusions_of_an_update():
     f = jax.jit(lambda x, y: jnp.tanh(x @ y) * 2.0 + jnp.exp(x).sum())
     k = bench.hlo_kernel_count(f.lower(jnp.ones((4, 4)), jnp.ones((4, 4))).compile())
-    assert k["fusions"] >= 1 and k["while_loops"] == 0
+    assert k["fusions"] >= 1 and k["while_loops"] == 0 and k["step_fusions"] == -1
+
+
+def test_hlo_kernel_count_finds_the_kernels_of_the_loop_with_most_trips():
+    def f(x):
+        inner = lambda c, _: (jnp.tanh(c) * 2.0 + jnp.exp(c).sum(), None)  # noqa: E731
+        outer = lambda c, _: (jax.lax.scan(inner, jnp.sin(c), None, length=7)[0] * 3.0, None)  # noqa: E731
+        return jax.lax.scan(outer, x, None, length=3)[0]
+
+    k = bench.hlo_kernel_count(jax.jit(f).lower(jnp.ones((4, 4))).compile())
+    assert k["while_loops"] == 2 and 1 <= k["step_fusions"] < k["fusions"]
 
 
 def test_summarize_trace_unions_overlapping_events_per_process():
