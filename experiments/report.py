@@ -12,7 +12,9 @@ log axis), and for an f-PPO alpha grid with 0.5 and mirrored pairs (fig4.2) also
 Conventions: scores are means over the seeds whose run stayed finite (a NaN run is reported, not
 averaged); std is the population std over those seeds (ddof=0). Normalised score per task:
 (score - random) / (best - random), best = the best configuration of the merged runs on that task,
-random = uniform random actions under the same protocol; averaged over tasks.
+random = uniform random actions under the same protocol; averaged over tasks. Its uncertainty: a
+bootstrap over seeds (`bootstrap_normalized`: a 90% interval and the share of resamples in which a
+configuration is best), in summary.md and normalized.csv.
 """
 
 from __future__ import annotations
@@ -164,6 +166,46 @@ def normalized_rows(data, rows=None) -> list[dict[str, Any]]:
     return out
 
 
+def bootstrap_normalized(data, resamples: int = 2000, seed: int = 0, level: float = 0.9) -> dict[str, dict]:
+    """How certain the Table 3.3-style averages are: resample each configuration's finite seeds on each
+    task with replacement, recompute every task's best and the averages, `resamples` times.
+
+    Returns per label {"lo", "hi"} (the central `level` interval of the average over tasks) and
+    "p_best" (the share of resamples in which this configuration has the highest average). The
+    normalisation is the one of `final_rows`: (mean - random) / (best mean - random), per task.
+    """
+    labels = labels_in_order(data)
+    rng = np.random.default_rng(seed)
+    totals, counts = np.zeros((resamples, len(labels))), np.zeros(len(labels))
+    for task in data["tasks"]:
+        rnd = data["random"][task]["mean"]
+        seeds = {}
+        for g in (g for g in data["groups"] if g["task"] == task):
+            for c, label in enumerate(g["labels"]):
+                x = np.asarray(g["sampled"][c], float)
+                x = x[~np.asarray(g["nan"][c], bool) & np.isfinite(x)]
+                if x.size:
+                    seeds[labels.index(label)] = x
+        if not seeds:
+            continue
+        means = np.full((resamples, len(labels)), np.nan)
+        for i, x in seeds.items():
+            means[:, i] = x[rng.integers(0, x.size, size=(resamples, x.size))].mean(axis=1)
+        span = np.nanmax(means, axis=1, keepdims=True) - rnd
+        with np.errstate(invalid="ignore", divide="ignore"):
+            norm = np.where(span > 0, (means - rnd) / span, np.nan)
+        ok = np.isfinite(norm)
+        totals += np.where(ok, norm, 0.0)
+        counts += ok.all(axis=0)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        avg = totals / np.where(counts > 0, counts, np.nan)
+    q = (1.0 - level) / 2.0
+    best = np.bincount(np.nanargmax(np.where(np.isfinite(avg), avg, -np.inf), axis=1), minlength=len(labels))
+    return {lab: {"lo": float(np.nanquantile(avg[:, i], q)) if counts[i] else math.nan,
+                  "hi": float(np.nanquantile(avg[:, i], 1.0 - q)) if counts[i] else math.nan,
+                  "p_best": float(best[i] / resamples)} for i, lab in enumerate(labels)}
+
+
 def _pm(m: float, s: float, bold: bool = False, digits: int = 2) -> str:
     if not math.isfinite(m):
         return "NaN"
@@ -213,13 +255,16 @@ def summary_markdown(data) -> str:
         lines.append("")
     if len(labels) > 1:
         norm = normalized_rows(data, rows)
+        boot = bootstrap_normalized(data)
         has_ref = any(math.isfinite(n["thesis"]) for n in norm)
         lines += ["## Normalised score (Table 3.3 style)", "",
                   "Per task (score − random) / (best − random), best = best configuration here; sampled-action "
-                  "scores, averaged over tasks (the mean-action average beside it).", "",
+                  "scores, averaged over tasks (the mean-action average beside it). 90% interval and P(best): "
+                  "bootstrap over seeds (each configuration's seeds resampled per task, 2000 times; "
+                  "`bootstrap_normalized`).", "",
                   "| Configuration | " + " | ".join(task_name(t) for t in data["tasks"])
-                  + " | average | average (mean action) |" + (" thesis |" if has_ref else ""),
-                  "|---" * (len(data["tasks"]) + 3 + has_ref) + "|"]
+                  + " | average | 90% interval | P(best) | average (mean action) |" + (" thesis |" if has_ref else ""),
+                  "|---" * (len(data["tasks"]) + 5 + has_ref) + "|"]
         best = max((n["average_sampled"] for n in norm if math.isfinite(n["average_sampled"])), default=math.nan)
         for n in norm:
             avg = _num(n["average_sampled"])
@@ -228,7 +273,8 @@ def summary_markdown(data) -> str:
             if n["tasks_missing"]:
                 avg += f" (no score: {n['tasks_missing']})"
             lines.append(f"| {n['label']} | " + " | ".join(_num(n["per_task"].get(t, math.nan)) for t in data["tasks"])
-                         + f" | {avg} | {_num(n['average_mean_action'])} |"
+                         + f" | {avg} | [{_num(boot[n['label']]['lo'])}, {_num(boot[n['label']]['hi'])}] | "
+                         f"{_num(boot[n['label']]['p_best'], 2)} | {_num(n['average_mean_action'])} |"
                          + (f" {_num(n['thesis'])} |" if has_ref else ""))
         lines.append("")
     bad = [r for r in rows if r["nan_seeds"]]
@@ -274,10 +320,13 @@ def summary_csv(data, rows=None) -> str:
 
 def normalized_csv(data, rows=None) -> str:
     norm = normalized_rows(data, rows)
-    out = [["label", "group"] + list(data["tasks"]) + ["average_sampled", "average_mean_action", "thesis"]]
+    boot = bootstrap_normalized(data)
+    out = [["label", "group"] + list(data["tasks"]) + ["average_sampled", "average_sampled_lo90", "average_sampled_hi90",
+                                                        "p_best", "average_mean_action", "thesis"]]
     for n in norm:
+        b = boot[n["label"]]
         out.append([n["label"], n["group"]] + [n["per_task"].get(t, math.nan) for t in data["tasks"]]
-                   + [n["average_sampled"], n["average_mean_action"], n["thesis"]])
+                   + [n["average_sampled"], b["lo"], b["hi"], b["p_best"], n["average_mean_action"], n["thesis"]])
     return _csv(out)
 
 

@@ -75,6 +75,26 @@ def test_tables_by_hand(tmp_path):
     assert "Normalised score" in md and "seed(s) 1@3" in md
 
 
+def test_bootstrap_normalized_intervals_and_best_share(tmp_path):
+    """Resampling seeds: a configuration ahead on every seed is best in every resample; seeds that all
+    agree give an interval of width 0 at the point estimate; a NaN seed never enters."""
+    d = fake_run(str(tmp_path / "r"), ["hopper", "reacher"], SAMPLED, RANDOM,
+                 nan={"reacher": [[False] * 3, [False, True, False]]})
+    data = report.load([d])
+    boot = report.bootstrap_normalized(data, resamples=500)
+    norm = {n["label"]: n for n in report.normalized_rows(data)}
+    assert boot[ENT]["p_best"] == 1.0 and boot[MMPO]["p_best"] == 0.0
+    # ENT is best on both tasks in every resample (hopper 40-60 > 10-30; reacher -5/-4 > -10..-6): exactly 1
+    assert boot[ENT]["lo"] == pytest.approx(1.0) and boot[ENT]["hi"] == pytest.approx(1.0)
+    lo, hi = boot[MMPO]["lo"], boot[MMPO]["hi"]
+    assert 0.0 < lo < norm[MMPO]["average_sampled"] < hi < 1.0
+    # the 1e9 of reacher/ENT's NaN seed would push MMPO's reacher score to ~0 in resamples that draw it
+    assert lo > 0.3
+    same = fake_run(str(tmp_path / "s"), ["hopper"], {"hopper": [[10, 10, 10], [40, 40, 40]]}, {"hopper": 0.0})
+    b = report.bootstrap_normalized(report.load([same]), resamples=50)
+    assert b[MMPO]["lo"] == pytest.approx(0.25) and b[MMPO]["hi"] == pytest.approx(0.25)
+
+
 def test_write_report_and_merge(tmp_path):
     a = fake_run(str(tmp_path / "a"), ["hopper"], SAMPLED, RANDOM)
     b = fake_run(str(tmp_path / "b"), ["reacher"], SAMPLED, RANDOM)
@@ -88,7 +108,8 @@ def test_write_report_and_merge(tmp_path):
     md = open(os.path.join(merged, "summary.md")).read()
     assert "Hopper-v2" in md and "Reacher-v2" in md
     norm = open(os.path.join(merged, "normalized.csv")).read().splitlines()
-    assert norm[0] == "label,group,reacher,hopper,average_sampled,average_mean_action,thesis"
+    assert norm[0] == ("label,group,reacher,hopper,average_sampled,average_sampled_lo90,average_sampled_hi90,"
+                       "p_best,average_mean_action,thesis")
     assert os.path.exists(os.path.join(merged, "plots", "returns.png"))
     for name, run in (("a", a), ("b", b)):  # the merge names how every number was made
         with open(os.path.join(merged, "configs", f"{name}.json")) as f, open(os.path.join(run, "config.json")) as g:
