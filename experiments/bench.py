@@ -647,9 +647,9 @@ def throughput_markdown(doc):
         split = {t: r for t, r in tr.items() if "split_update_s" in r}
         if split:
             out += ["", "### an iteration's halves, timed apart (split=1)", "",
-                    "| task | train ms/iteration | collect + GAE ms | update ms | update share | "
+                    "| task | train ms/iteration | one iteration alone ms | collect + GAE ms | update ms | update share | "
                     "update kernels (fusions / custom calls; per minibatch step) | update compile s | profiled update |",
-                    "|---|---:|---:|---:|---:|---|---:|---|"]
+                    "|---|---:|---:|---:|---:|---:|---|---:|---|"]
             for task, r in split.items():
                 k = r.get("split_update_kernels", {})
                 prof = r.get("split_update_profile") or {}
@@ -658,6 +658,7 @@ def throughput_markdown(doc):
                     f"{n}: {v['events']} events, busy {v['busy_ms']:.1f} of {v['span_ms']:.1f} ms"
                     for n, v in (dev or list(prof.items()))[:2])
                 out.append(f"| {task} | {_f(1e3 * r.get('train_s_per_iteration', float('nan')), '.1f')} | "
+                           f"{_f(1e3 * r.get('split_iteration_s', float('nan')), '.1f')} | "
                            f"{_f(1e3 * r['split_collect_s'], '.1f')} | {_f(1e3 * r['split_update_s'], '.1f')} | "
                            f"{_f(r.get('split_update_share'), '.2f')} | {k.get('fusions', '')} / "
                            f"{k.get('custom_calls', '')}; {k.get('step_fusions', '')} / {k.get('step_custom_calls', '')} | {_f(r.get('split_update_compile_s'), '.1f')} | {prof_txt} |")
@@ -1032,14 +1033,18 @@ def hlo_kernel_count(compiled) -> dict[str, int]:
 def prepare_split(static, env, hps, seed=0):
     """An iteration's two halves as separate compiled programs over R runs (hps has a leading axis R):
     `collect` (T env steps with pi_old, GAE, the Batch) and `update` (the algorithm's M epochs of
-    minibatch steps on that Batch). Their times add up to about one training iteration minus the
-    metrics; `update_s` is the learner's fixed cost that issue 6's target 1 is about."""
+    minibatch steps on that Batch), and `iteration` (one whole training iteration, metrics included,
+    as its own program: no scan over iterations around it). collect + update add up to about one
+    iteration minus the metrics; `update_s` is the learner's fixed cost that issue 6's target 1 is
+    about, and `iteration_s` against the train row's ms/iteration isolates the cost of the training
+    program's outer scan and of returning the whole TrainState."""
     from mmpo_jax.train import make_trainer
 
     trainer = make_trainer(static, env)
     states = _init_states(trainer, hps, seed)
     collect = jax.jit(jax.vmap(lambda st, hp: trainer.collect(st, hp, st.key)[2]))
     update = jax.jit(jax.vmap(lambda st, b, hp: trainer.algorithm.update(st.algo, b, hp, st.key, 0.0)[0]))
+    iteration = jax.jit(jax.vmap(trainer.iteration))
     t0 = time.perf_counter()
     collect_c = collect.lower(states, hps).compile()
     collect_compile_s = time.perf_counter() - t0
@@ -1047,17 +1052,20 @@ def prepare_split(static, env, hps, seed=0):
     t0 = time.perf_counter()
     update_c = update.lower(states, batch, hps).compile()
     update_compile_s = time.perf_counter() - t0
-    return {"collect": collect_c, "update": update_c, "states": states, "batch": batch, "hps": hps,
-            "collect_compile_s": collect_compile_s, "update_compile_s": update_compile_s,
+    iteration_c = iteration.lower(states, hps).compile()
+    return {"collect": collect_c, "update": update_c, "iteration": iteration_c, "states": states, "batch": batch,
+            "hps": hps, "collect_compile_s": collect_compile_s, "update_compile_s": update_compile_s,
             "update_kernels": hlo_kernel_count(update_c)}
 
 
 def measure_split(prep, repeats):
-    """Best of `repeats` steady calls of each half (after one warm-up call each), in seconds."""
+    """Best of `repeats` steady calls of each program (collect, update, iteration; after one warm-up call
+    each), in seconds."""
     out = {"collect_compile_s": prep["collect_compile_s"], "update_compile_s": prep["update_compile_s"],
            "update_kernels": prep["update_kernels"]}
     for name, args in (("collect", (prep["states"], prep["hps"])),
-                       ("update", (prep["states"], prep["batch"], prep["hps"]))):
+                       ("update", (prep["states"], prep["batch"], prep["hps"])),
+                       ("iteration", (prep["states"], prep["hps"]))):
         fn = prep[name]
         _block(fn(*args))
         times = []

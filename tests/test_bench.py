@@ -242,7 +242,7 @@ def test_train_split_times_collect_and_update_apart(tmp_path):
     bench.main(["train", "tasks=point_mass", "split=1", "profile=1", f"out={out}", *TINY_TRAIN])
     row = _load(out)["train"]["point_mass"]
     assert "error" not in row, row.get("error")
-    assert row["split_collect_s"] > 0 and row["split_update_s"] > 0
+    assert row["split_collect_s"] > 0 and row["split_update_s"] > 0 and row["split_iteration_s"] > 0
     assert row["split_update_share"] == pytest.approx(
         row["split_update_s"] / (row["split_collect_s"] + row["split_update_s"]))
     k = row["split_update_kernels"]
