@@ -81,9 +81,7 @@ def make(static, nets: Networks, adaptive_kl: bool = False) -> base.Algorithm:
     def update(state: base.AlgoState, batch: base.Batch, hp, key, progress):
         frac = 1.0 - progress if static.anneal else 1.0
         lr, clip = hp.lr * frac, hp.clip * frac
-        body = lambda s, mb: minibatch(s, mb._replace(log_std_old=batch.log_std_old), hp, lr, clip)  # noqa: E731
-        state, info = base.minibatch_epochs(body, state, base.shuffled_fields(batch), static.minibatch_size,
-                                            static.epochs, key, static.learner_unroll)
+        state, info = base.batch_epochs(lambda s, mb: minibatch(s, mb, hp, lr, clip), state, batch, static, key)
         info = jax.tree.map(jnp.mean, info)
         if adaptive_kl:
             mean, log_std = nets.policy(state.policy, batch.obs)
