@@ -1066,14 +1066,7 @@ def measure_split(prep, repeats):
     for name, args in (("collect", (prep["states"], prep["hps"])),
                        ("update", (prep["states"], prep["batch"], prep["hps"])),
                        ("iteration", (prep["states"], prep["hps"]))):
-        fn = prep[name]
-        _block(fn(*args))
-        times = []
-        for _ in range(max(repeats, 1)):
-            t0 = time.perf_counter()
-            _block(fn(*args))
-            times.append(time.perf_counter() - t0)
-        out[f"{name}_s"] = min(times)
+        out[f"{name}_s"] = min(_steady_times(lambda _: prep[name](*args), repeats))
     return out
 
 
@@ -1165,15 +1158,20 @@ def prepare_inner_raw(env, batch, steps, seed=0):
             "compile_s": time.perf_counter() - t0}
 
 
+def _steady_times(call, repeats):
+    """One warm-up `call(0)`, then the seconds of `repeats` (at least 1) blocked calls `call(i)`, i = 1.."""
+    _block(call(0))
+    times = []
+    for i in range(1, max(repeats, 1) + 1):
+        t0 = time.perf_counter()
+        _block(call(i))
+        times.append(time.perf_counter() - t0)
+    return times
+
+
 def measure_inner_raw(prep, repeats):
     compiled, state, key = prep.pop("compiled"), prep.pop("state"), prep["key"]
-    _block(compiled(state, key))
-    times = []
-    for i in range(max(repeats, 1)):
-        t0 = time.perf_counter()
-        _block(compiled(state, jax.random.fold_in(key, i + 1)))
-        times.append(time.perf_counter() - t0)
-    best = min(times)
+    best = min(_steady_times(lambda i: compiled(state, key if i == 0 else jax.random.fold_in(key, i)), repeats))
     return {"inner_sps": prep["batch"] * prep["steps"] / best,
             "inner_step_latency_ms": 1e3 * best / prep["steps"], "inner_compile_s": prep["compile_s"]}
 

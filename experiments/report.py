@@ -101,8 +101,14 @@ def load(run_dirs: list[str]) -> dict[str, Any]:
 
 # ------------------------------------------------------------------------------------------ tables
 
+def _finite_seeds(x, ok) -> np.ndarray:
+    """The scores of the seeds whose run stayed finite (`ok`) and whose score is finite."""
+    x = np.asarray(x, float)
+    return x[np.asarray(ok, bool) & np.isfinite(x)]
+
+
 def _stats(x: np.ndarray, ok: np.ndarray) -> tuple[float, float, int]:
-    v = x[ok & np.isfinite(x)]
+    v = _finite_seeds(x, ok)
     if v.size == 0:
         return math.nan, math.nan, 0
     return float(np.mean(v)), float(np.std(v)), int(v.size)
@@ -182,8 +188,7 @@ def bootstrap_normalized(data, resamples: int = 2000, seed: int = 0, level: floa
         seeds = {}
         for g in (g for g in data["groups"] if g["task"] == task):
             for c, label in enumerate(g["labels"]):
-                x = np.asarray(g["sampled"][c], float)
-                x = x[~np.asarray(g["nan"][c], bool) & np.isfinite(x)]
+                x = _finite_seeds(g["sampled"][c], ~np.asarray(g["nan"][c], bool))
                 if x.size:
                     seeds[labels.index(label)] = x
         if not seeds:
@@ -217,8 +222,9 @@ def _num(x: float, digits: int = 3) -> str:
     return f"{x:.{digits}f}" if math.isfinite(x) else "–"
 
 
-def summary_markdown(data) -> str:
-    rows = final_rows(data)
+def summary_markdown(data, rows=None, boot=None) -> str:
+    """summary.md; `rows` / `boot` (final_rows, bootstrap_normalized), when already computed."""
+    rows = rows if rows is not None else final_rows(data)
     labels = labels_in_order(data)
     seeds = sorted({len(g["seeds"]) for g in data["groups"]})
     eps = sorted({int(data["random"][t].get("episodes", 0)) for t in data["tasks"]})
@@ -255,7 +261,7 @@ def summary_markdown(data) -> str:
         lines.append("")
     if len(labels) > 1:
         norm = normalized_rows(data, rows)
-        boot = bootstrap_normalized(data)
+        boot = boot if boot is not None else bootstrap_normalized(data)
         has_ref = any(math.isfinite(n["thesis"]) for n in norm)
         lines += ["## Normalised score (Table 3.3 style)", "",
                   "Per task (score − random) / (best − random), best = best configuration here; sampled-action "
@@ -318,9 +324,9 @@ def summary_csv(data, rows=None) -> str:
     return _csv(out)
 
 
-def normalized_csv(data, rows=None) -> str:
+def normalized_csv(data, rows=None, boot=None) -> str:
     norm = normalized_rows(data, rows)
-    boot = bootstrap_normalized(data)
+    boot = boot if boot is not None else bootstrap_normalized(data)
     out = [["label", "group"] + list(data["tasks"]) + ["average_sampled", "average_sampled_lo90", "average_sampled_hi90",
                                                         "p_best", "average_mean_action", "thesis"]]
     for n in norm:
@@ -510,8 +516,9 @@ def write_report(run_dir: str | list[str], out: str | None = None) -> list[str]:
     out = out or dirs[0]
     rows = final_rows(data)
     paths = []
-    for name, text in (("summary.md", summary_markdown(data)), ("summary.csv", summary_csv(data, rows)),
-                       ("normalized.csv", normalized_csv(data, rows))):
+    boot = bootstrap_normalized(data)  # 2000 resamples: computed once for both files
+    for name, text in (("summary.md", summary_markdown(data, rows, boot)), ("summary.csv", summary_csv(data, rows)),
+                       ("normalized.csv", normalized_csv(data, rows, boot))):
         p = os.path.join(out, name)
         files.atomic_write_text(p, text)
         paths.append(p)
