@@ -64,8 +64,9 @@ Flags of train / brax_ppo / table3_4
   default), inner (1: also time brax's own env.step without our time limit / auto-reset),
   split (1: also time an iteration's two halves apart, collect + GAE and the algorithm's update, each
   its own compiled program over the same R runs, and count the update program's kernels; see
-  `prepare_split`), profile (1, with split: one update call under jax.profiler.trace, its
-  perfetto trace kept in <out>/profile-<task>/ and summarised per process, `profile_call`),
+  `prepare_split`; timed from the states the train row's calls reached), profile (1: one steady
+  training call under jax.profiler.trace, its perfetto trace kept in <out>/profile-<task>/ and
+  summarised per process with its costliest kernels, `profile_call`),
   compile_workers (0: compile then time, task by task; K: K threads compile the train tasks
   while the main thread times what is ready: far shorter wall time; every row then records
   `background_compiles`, the compiles running beside its timing), early_compiles (1: start
@@ -647,20 +648,29 @@ def throughput_markdown(doc):
         split = {t: r for t, r in tr.items() if "split_update_s" in r}
         if split:
             out += ["", "### an iteration's halves, timed apart (split=1)", "",
-                    "| task | train ms/iteration | one iteration alone ms | collect + GAE ms | update ms | update share | "
-                    "update kernels (fusions / custom calls; per minibatch step) | update compile s | profiled update |",
-                    "|---|---:|---:|---:|---:|---:|---|---:|---|"]
+                    "(from the train row's steady states when `from steady` says yes; raw step: the raw runner from "
+                    "those env states, random actions)", "",
+                    "| task | from steady | train ms/iteration | one iteration alone ms | rollout ms | collect + GAE ms | "
+                    "update ms | update share | rollout ms/step | raw ms/step | "
+                    "update kernels (fusions / custom calls; per minibatch step) | update compile s | profiled train call |",
+                    "|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---|---:|---|"]
             for task, r in split.items():
                 k = r.get("split_update_kernels", {})
-                prof = r.get("split_update_profile") or {}
+                prof = r.get("train_profile") or {}
+                steps = r.get("rollout_length") or float("nan")
                 dev = [(n, v) for n, v in prof.items() if isinstance(v, dict) and ("GPU" in n or "device" in n)]
                 prof_txt = prof.get("error", "")[:60] if "error" in prof else "; ".join(
                     f"{n}: {v['events']} events, busy {v['busy_ms']:.1f} of {v['span_ms']:.1f} ms"
                     for n, v in (dev or list(prof.items()))[:2])
-                out.append(f"| {task} | {_f(1e3 * r.get('train_s_per_iteration', float('nan')), '.1f')} | "
-                           f"{_f(1e3 * r.get('split_iteration_s', float('nan')), '.1f')} | "
+                nan = float("nan")
+                out.append(f"| {task} | {'yes' if r.get('split_from_steady_states') else 'no'} | "
+                           f"{_f(1e3 * r.get('train_s_per_iteration', nan), '.1f')} | "
+                           f"{_f(1e3 * r.get('split_iteration_s', nan), '.1f')} | "
+                           f"{_f(1e3 * r.get('split_rollout_s', nan), '.1f')} | "
                            f"{_f(1e3 * r['split_collect_s'], '.1f')} | {_f(1e3 * r['split_update_s'], '.1f')} | "
-                           f"{_f(r.get('split_update_share'), '.2f')} | {k.get('fusions', '')} / "
+                           f"{_f(r.get('split_update_share'), '.2f')} | "
+                           f"{_f(1e3 * r.get('split_rollout_s', nan) / steps, '.3f')} | "
+                           f"{_f(r.get('split_raw_from_steady_step_ms', nan), '.3f')} | {k.get('fusions', '')} / "
                            f"{k.get('custom_calls', '')}; {k.get('step_fusions', '')} / {k.get('step_custom_calls', '')} | {_f(r.get('split_update_compile_s'), '.1f')} | {prof_txt} |")
     ppo = [(sec, t, r) for sec in ("brax_ppo", "brax_ppo_brax_solver", "ours_ppo_same_config")
            for t, r in doc.get(sec, {}).items()]
@@ -984,6 +994,7 @@ def measure_training(prep, repeats):
         times.append(time.perf_counter() - t0)
     best = min(times)
     nan = np.asarray(metrics["nan"])
+    prep["steady_states"], prep["steady_compiled"] = states, compiled  # for the split and the profile
     return {**prep["timing"], "first_call_s": first_s, "steady_s": times, "best_s": best,
             "compiles_in_steady_calls": compiles_between(t_steady, time.perf_counter()),
             "sps": prep["runs"] * prep["steps_per_iter"] * prep["iterations"] / best,
@@ -1043,6 +1054,7 @@ def prepare_split(static, env, hps, seed=0):
     trainer = make_trainer(static, env)
     states = _init_states(trainer, hps, seed)
     collect = jax.jit(jax.vmap(lambda st, hp: trainer.collect(st, hp, st.key)[2]))
+    rollout_only = jax.jit(jax.vmap(lambda st, hp: trainer.collect(st, hp, st.key)[1]))
     update = jax.jit(jax.vmap(lambda st, b, hp: trainer.algorithm.update(st.algo, b, hp, st.key, 0.0)[0]))
     iteration = jax.jit(jax.vmap(trainer.iteration))
     t0 = time.perf_counter()
@@ -1053,20 +1065,44 @@ def prepare_split(static, env, hps, seed=0):
     update_c = update.lower(states, batch, hps).compile()
     update_compile_s = time.perf_counter() - t0
     iteration_c = iteration.lower(states, hps).compile()
-    return {"collect": collect_c, "update": update_c, "iteration": iteration_c, "states": states, "batch": batch,
+    rollout_c = rollout_only.lower(states, hps).compile()
+    return {"collect": collect_c, "update": update_c, "iteration": iteration_c, "rollout": rollout_c,
+            "states": states, "batch": batch,
             "hps": hps, "collect_compile_s": collect_compile_s, "update_compile_s": update_compile_s,
             "update_kernels": hlo_kernel_count(update_c)}
 
 
-def measure_split(prep, repeats):
-    """Best of `repeats` steady calls of each program (collect, update, iteration; after one warm-up call
-    each), in seconds."""
+def flat_env_states(states):
+    """The R runs' collector env states [R, N, ...] as one raw-benchmark batch [R * N, ...] (copies)."""
+    return jax.tree.map(lambda x: jnp.array(x.reshape((x.shape[0] * x.shape[1],) + x.shape[2:]), copy=True),
+                        states.collector.env)  # (no -1: MJX keeps empty [..., 0] arrays)
+
+
+def measure_split(prep, repeats, steady=None, raw=None):
+    """Best of `repeats` steady calls of each program (rollout alone, collect = rollout + GAE + Batch,
+    update, iteration; after one warm-up call each), in seconds.
+
+    steady: TrainStates [R] reached by training (the train row's calls): every program then starts
+    from them rather than from the initial states. MJX's solver loops run until the batch's slowest
+    env converges, so a step's cost depends on the states; the split is then comparable with the train
+    row. raw: (compiled raw runner, its steps): `raw_from_steady_step_ms` times it from the same
+    steady env states (random actions), the peer of `rollout_s` per step."""
+    states = steady if steady is not None else prep["states"]
     out = {"collect_compile_s": prep["collect_compile_s"], "update_compile_s": prep["update_compile_s"],
-           "update_kernels": prep["update_kernels"]}
-    for name, args in (("collect", (prep["states"], prep["hps"])),
-                       ("update", (prep["states"], prep["batch"], prep["hps"])),
-                       ("iteration", (prep["states"], prep["hps"]))):
+           "update_kernels": prep["update_kernels"], "from_steady_states": steady is not None}
+    batch = _block(prep["collect"](states, prep["hps"])) if steady is not None else prep["batch"]
+    for name, args in (("rollout", (states, prep["hps"])), ("collect", (states, prep["hps"])),
+                       ("update", (states, batch, prep["hps"])), ("iteration", (states, prep["hps"]))):
         out[f"{name}_s"] = min(_steady_times(lambda _: prep[name](*args), repeats))
+    if raw is not None and steady is not None:
+        compiled, steps = raw
+        times = []
+        for i in range(max(repeats, 1) + 1):  # the first call is the warm-up; a fresh copy per call
+            start = _block(flat_env_states(steady))  # (the runner donates its input), copied untimed
+            t0 = time.perf_counter()
+            _block(compiled(start, jax.random.fold_in(_key(1), i)))
+            times.append(time.perf_counter() - t0)
+        out["raw_from_steady_step_ms"] = 1e3 * min(times[1:]) / steps
     return out
 
 
@@ -1091,15 +1127,23 @@ def profile_call(fn, args, trace_dir: str) -> dict:
     return summarize_trace(doc["traceEvents"] if isinstance(doc, dict) else doc)
 
 
-def summarize_trace(events: list[dict]) -> dict:
-    """Chrome/perfetto trace events -> {process name: {events, busy_ms, span_ms}} ('X' events only)."""
+def summarize_trace(events: list[dict], top: int = 25) -> dict:
+    """Chrome/perfetto trace events -> {process name: {events, busy_ms, span_ms, top, arg_keys}} ('X'
+    events only). top: the `top` event names by total duration, each [name, count, total ms] (on a
+    GPU, the kernels that take the time and how often they run); arg_keys: the argument names the
+    process's events carry (what else the trace can be grouped by)."""
     names = {e["pid"]: e["args"]["name"] for e in events
              if e.get("ph") == "M" and e.get("name") == "process_name" and "pid" in e}
     spans: dict[str, list[tuple[float, float]]] = {}
+    by_name: dict[str, dict[str, list[float]]] = {}
+    arg_keys: dict[str, set] = {}
     for e in events:
         if e.get("ph") == "X" and "ts" in e:
-            spans.setdefault(names.get(e.get("pid"), str(e.get("pid"))), []).append(
-                (float(e["ts"]), float(e["ts"]) + float(e.get("dur", 0.0))))
+            proc = names.get(e.get("pid"), str(e.get("pid")))
+            dur = float(e.get("dur", 0.0))
+            spans.setdefault(proc, []).append((float(e["ts"]), float(e["ts"]) + dur))
+            by_name.setdefault(proc, {}).setdefault(str(e.get("name", "?"))[:120], []).append(dur)
+            arg_keys.setdefault(proc, set()).update((e.get("args") or {}).keys())
     out = {}
     for proc, iv in spans.items():
         iv.sort()
@@ -1108,7 +1152,10 @@ def summarize_trace(events: list[dict]) -> dict:
             if b > end:
                 busy += b - max(a, end)
                 end = b
-        out[proc] = {"events": len(iv), "busy_ms": busy / 1e3, "span_ms": (end - iv[0][0]) / 1e3}
+        ranked = sorted(by_name[proc].items(), key=lambda kv: -sum(kv[1]))[:top]
+        out[proc] = {"events": len(iv), "busy_ms": busy / 1e3, "span_ms": (end - iv[0][0]) / 1e3,
+                     "top": [[n, len(d), round(sum(d) / 1e3, 4)] for n, d in ranked],
+                     "arg_keys": sorted(arg_keys[proc])[:40]}
     return out
 
 
@@ -1122,7 +1169,7 @@ def prepare_raw(env, batch, steps, seed=0):
 
 
 def measure_raw(prep, repeats):
-    compiled, state, key = prep.pop("compiled"), prep.pop("state"), prep["key"]
+    compiled, state, key = prep["compiled"], prep.pop("state"), prep["key"]
     first_s, times, total = _time_calls(compiled, state, key, max(repeats, 1))
     best = min(times)
     return {"compile_s": prep["compile_s"], "first_call_s": first_s, "steady_s": times, "best_s": best,
@@ -1249,18 +1296,19 @@ def measure_train_task(flags, row, prep):
                     "compiles_in_steady_calls": tr["compiles_in_steady_calls"],
                     "ratio": tr["sps"] / raw["sps"], "train_s_per_iteration": tr["best_s"] / n,
                     "env_share_est": min(1.0, raw["best_s"] / tr["best_s"])})
+        steady = prep["train"].pop("steady_states", None)
+        train_c = prep["train"].pop("steady_compiled", None)
         if "split" in prep:
-            sp = measure_split(prep["split"], repeats)
+            sp = measure_split(prep["split"], repeats, steady, (prep["raw"]["compiled"], row["sequential_env_steps"]))
             row.update({f"split_{k}": v for k, v in sp.items()})
-            if flags["profile"] == "1":
-                sp_prep = prep["split"]
-                try:
-                    row["split_update_profile"] = profile_call(
-                        sp_prep["update"], (sp_prep["states"], sp_prep["batch"], sp_prep["hps"]),
-                        os.path.join(flags["out"], f"profile-{prep['task']}"))
-                except Exception as err:  # the profile is extra: its failure must not lose the timings
-                    row["split_update_profile"] = {"error": f"{type(err).__name__}: {err}"[:500]}
             row["split_update_share"] = sp["update_s"] / (sp["collect_s"] + sp["update_s"])
+        if flags["profile"] == "1" and train_c is not None:
+            try:  # one steady training call (the train row's program) under the profiler
+                row["train_profile"] = profile_call(train_c, (steady, prep["train"]["hps"]),
+                                                    os.path.join(flags["out"], f"profile-{prep['task']}"))
+            except Exception as err:  # the profile is extra: its failure must not lose the timings
+                row["train_profile"] = {"error": f"{type(err).__name__}: {err}"[:500]}
+        prep["raw"].pop("compiled", None)
     except Exception as err:
         row["error"] = f"{type(err).__name__}: {err}"[:2000]
     return row

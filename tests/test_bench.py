@@ -243,15 +243,18 @@ def test_train_split_times_collect_and_update_apart(tmp_path):
     row = _load(out)["train"]["point_mass"]
     assert "error" not in row, row.get("error")
     assert row["split_collect_s"] > 0 and row["split_update_s"] > 0 and row["split_iteration_s"] > 0
+    assert row["split_rollout_s"] > 0 and row["split_from_steady_states"] is True
+    assert row["split_raw_from_steady_step_ms"] > 0
     assert row["split_update_share"] == pytest.approx(
         row["split_update_s"] / (row["split_collect_s"] + row["split_update_s"]))
     k = row["split_update_kernels"]
     assert k["fusions"] > 0 and k["while_loops"] >= 2  # the epoch scan and the minibatch scan
     assert 0 < k["step_fusions"] < k["fusions"]  # the minibatch step's own kernels
-    prof = row["split_update_profile"]
+    prof = row["train_profile"]
     assert "error" not in prof, prof
     host = [v for k, v in prof.items() if "CPU" in k]
     assert host and host[0]["events"] > 0 and 0 < host[0]["busy_ms"] <= host[0]["span_ms"] + 1e-9
+    assert host[0]["top"] and all(count >= 1 and ms >= 0 for _, count, ms in host[0]["top"])
     assert os.path.isdir(os.path.join(out, "profile-point_mass"))
     md = open(os.path.join(out, "cpu-throughput.md")).read()
     assert "an iteration's halves" in md and "| point_mass |" in md.split("an iteration's halves")[1]
@@ -282,3 +285,4 @@ def test_summarize_trace_unions_overlapping_events_per_process():
     gpu = out["/device:GPU:0"]
     assert gpu["events"] == 3 and gpu["busy_ms"] == pytest.approx(0.035) and gpu["span_ms"] == pytest.approx(0.12)
     assert out["2"]["events"] == 1  # a process without a name keeps its pid
+    assert gpu["top"] == [["?", 3, pytest.approx(0.04)]]  # unnamed events, 3 of them, 40 us in all
