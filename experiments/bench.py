@@ -1376,8 +1376,10 @@ def run_train(flags, doc, budget):
         with gpu_turn():
             for task, row, prep in prepared:
                 budget.begin("train_measure", f"train {task}")
+                t0 = time.perf_counter()
                 if prep is not None:
                     row = measure_train_task(flags, row, prep)
+                row["wall_s"] = row.get("prepare_s", 0.0) + time.perf_counter() - t0
                 row["compile_note"] = _TURN.note
                 budget.end()
                 del prep

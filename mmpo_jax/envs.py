@@ -199,6 +199,34 @@ def _mjx_swimmer_class():
     return MJXSwimmer
 
 
+def batched_step(env: "Env"):
+    """`jax.vmap(env.step)` over [N] environments whose own vmap (over runs, configs, ...) steps ONE
+    flat batch: under `vmap` the [R, N, ...] states are reshaped to [R * N, ...], stepped by one
+    `vmap(env.step)` and reshaped back (`jax.custom_batching.custom_vmap`; nested vmaps flatten
+    recursively). Same per-environment arithmetic as nested vmaps, which batch every MJX op over two
+    leading axes: on a 2-core CPU, IP and Reacher stepped 8-45% slower that way at 12 x 16 envs.
+
+    (states [N], actions [N, A]) -> (states [N], StepResult [N])."""
+
+    @jax.custom_batching.custom_vmap
+    def step(states, actions):
+        return jax.vmap(env.step)(states, actions)
+
+    @step.def_vmap
+    def _flat(axis_size, in_batched, states, actions):
+        def flatten(x, batched):
+            x = x if batched else jnp.broadcast_to(x, (axis_size,) + x.shape)
+            return x.reshape((axis_size * x.shape[1],) + x.shape[2:])  # (no -1: MJX has [.., 0] arrays)
+
+        args = jax.tree.map(flatten, (states, actions), tuple(in_batched))
+        n = jax.tree.leaves(args[1])[0].shape[0] // axis_size  # environments per batch member
+        out = step(*args)
+        out = jax.tree.map(lambda x: x.reshape((axis_size, n) + x.shape[1:]), out)
+        return out, jax.tree.map(lambda _: True, out)
+
+    return step
+
+
 def _set_solver_options(brax_env, solver_iterations, ls_iterations):
     """Replace the MJX model's opt.iterations / opt.ls_iterations (None keeps brax's value)."""
     changes = {}

@@ -16,6 +16,7 @@ import jax
 import jax.numpy as jnp
 
 from mmpo_jax import normalization as norm
+from mmpo_jax.envs import batched_step
 from mmpo_jax.networks import Networks, PolicyParams, gaussian_log_prob, gaussian_sample
 
 
@@ -70,12 +71,14 @@ def collect(env, nets: Networks, policy: PolicyParams, collector: Collector, key
     sample ("simulator": the simulator clamps the controls, the control cost sees the raw action).
     """
 
+    env_step = batched_step(env)  # one flat batch of environments under the caller's vmaps
+
     def step(c: Collector, k: jax.Array) -> tuple[Collector, Transition]:
         obs_rms = norm.rms_update(c.obs_rms, c.env.obs) if normalize_obs else c.obs_rms
         obs = _normalize(obs_rms, c.env.obs, normalize_obs)
         mean, log_std = nets.policy(policy, obs)
         action = gaussian_sample(k, mean, log_std)
-        env_state, res = jax.vmap(env.step)(c.env, env_action(action, clip_actions))
+        env_state, res = env_step(c.env, env_action(action, clip_actions))
         done = jnp.logical_or(res.terminated, res.truncated)
         if scale_reward:
             scaler, scaled = norm.reward_scaler_step(c.reward_scaler, res.reward, done, gamma)

@@ -137,6 +137,18 @@ def test_procs_children_compile_together_and_time_alone(tmp_path):
     assert max(r["device_window"][1] for r in rows[:2]) <= min(r["device_window"][0] for r in rows[2:])
 
 
+def test_procs_train_children_print_and_merge_their_rows(tmp_path):
+    """train with procs=2: each child compiles its task, times it on its turn, prints its row (wall
+    time included) and exits 0; the parent merges both rows."""
+    out = str(tmp_path)
+    bench.main(["train", "tasks=point_mass,point_mass", "procs=2", f"out={out}", *TINY_TRAIN])
+    rows = _load(out)["train"]
+    assert rows["point_mass"]["wall_s"] > 0 and rows["point_mass"]["train_sps"] > 0
+    (sync,) = [p for p in os.listdir(out) if p.startswith(".procs-")]
+    logs = [open(os.path.join(out, sync, f"w{i}.log")).read() for i in range(2)]
+    assert all("Traceback" not in log and "train point_mass" in log for log in logs)
+
+
 def test_table3_4_mode_runs_a_sweep_and_keeps_its_row_when_rechecked(tmp_path):
     """table3_4 end to end on the toy (a sweep subprocess per task): wall, compile and run times are
     recorded; a second call on the same runs_dir finds the work done and keeps the first call's

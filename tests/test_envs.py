@@ -260,3 +260,31 @@ def test_point_mass_optional_termination_and_jit_vmap():
         any_term |= np.asarray(res.terminated)
         away = jnp.where(res.terminated[:, None], jnp.sign(state.obs), away)
     assert any_term.all()
+
+
+@pytest.mark.parametrize("name", ["point_mass", "inverted_pendulum"])
+def test_batched_step_flattens_outer_vmaps_without_changing_a_bit(name):
+    """envs.batched_step under vmap steps one flat [R * N] batch: every output equals nested
+    vmap(vmap(env.step)) exactly, with batched or shared (unbatched) actions and two outer vmaps."""
+    env = envs.make(name)
+    r, n = 3, 4
+    flat = jax.vmap(env.reset)(jax.random.split(jax.random.PRNGKey(0), r * n))
+    states = jax.tree.map(lambda x: x.reshape((r, n) + x.shape[1:]), flat)
+    actions = jax.random.uniform(jax.random.PRNGKey(1), (r, n, env.action_size), minval=-1.0, maxval=1.0)
+    step = envs.batched_step(env)
+    nested = jax.vmap(jax.vmap(env.step))
+
+    def same(a, b):
+        leaves_a, leaves_b = jax.tree.leaves(a), jax.tree.leaves(b)
+        return len(leaves_a) == len(leaves_b) and all(
+            x.shape == y.shape and bool(jnp.array_equal(x, y)) for x, y in zip(leaves_a, leaves_b))
+
+    expect = jax.jit(nested)(states, actions)
+    assert same(jax.jit(jax.vmap(step))(states, actions), expect)
+    if name != "point_mass":
+        return  # the other cases compile the MJX step three more times: the toy covers them
+    shared = jax.jit(jax.vmap(jax.vmap(env.step), (0, None)))(states, actions[0])
+    assert same(jax.jit(jax.vmap(step, (0, None)))(states, actions[0]), shared)
+    two = jax.jit(jax.vmap(jax.vmap(step)))(jax.tree.map(lambda x: x[None], states), actions[None])
+    assert same(jax.tree.map(lambda x: x[0], two), expect)
+    assert same(jax.jit(step)(flat, actions.reshape(r * n, -1)), jax.jit(jax.vmap(env.step))(flat, actions.reshape(r * n, -1)))
