@@ -43,6 +43,9 @@ Flags
   Every combination is measured.
 - command_buffers (1): XLA_FLAGS gets mmpo_jax.xla_flags.LOOP_COMMAND_BUFFERS (GPU while loops as
   CUDA-graph conditionals) before JAX starts, as experiments.sweep does; 0 leaves XLA_FLAGS alone.
+- cholesky (`jax`): MJX's dense Cholesky factor / solves, `jax` (jax.scipy.linalg: cuSOLVER / cuBLAS
+  batched calls on a GPU) or `unrolled` (mmpo_jax.small_linalg, fused elementwise arithmetic); set
+  for the whole process and its children through $MMPO_JAX_CHOLESKY (envs.CHOLESKY_ENV_VAR).
 - disable (raw mode; `none`): comma list of MJX DisableBit sets ('+'-joined), e.g.
   `disable=none,contact,constraint`: where a step's latency goes (collision and contacts, the
   constraint solver). Diagnostic only: with parts switched off it is not the task.
@@ -127,6 +130,7 @@ DEFAULTS = {
     "seed": "0",
     "ls_iterations": "8",
     "command_buffers": "1",
+    "cholesky": "jax",
     "procs": "1",
     "disable": "none",
     "mps": "0",
@@ -218,6 +222,7 @@ def environment_info():
         "host": platform.node(),
         "argv": sys.argv[1:],
         "xla_flags": os.environ.get("XLA_FLAGS", ""),
+        "cholesky": os.environ.get(envs.CHOLESKY_ENV_VAR, "jax"),
     }
 
 
@@ -1888,6 +1893,9 @@ def main(argv=None):
     mode, flags = parse_flags(words)
     if flags["command_buffers"] == "1":  # before the backend starts; subprocesses inherit it
         xla_flags.enable_loop_command_buffers()
+    if flags["cholesky"] not in envs.CHOLESKY_CHOICES:
+        raise SystemExit(f"bad cholesky={flags['cholesky']!r}; choices: {envs.CHOLESKY_CHOICES}")
+    os.environ[envs.CHOLESKY_ENV_VAR] = flags["cholesky"]  # every envs.make here and in the children
     procs = int(flags["procs"])
     if flags["_sync"]:
         _TURN = GpuTurn(flags["_sync"], flags["_procs"], flags["_index"],

@@ -27,16 +27,24 @@ Conventions (SPEC sections 7 and 8):
   `opt.iterations` / `opt.ls_iterations`; None leaves brax's setting unchanged (brax's MJX models
   keep MuJoCo's `ls_iterations=50`, the XML's `solver_maxls` never reaches MJX). The default is
   `ls_iterations=DEFAULT_LS_ITERATIONS` (8): same trajectories, a fraction of the step latency.
+- `make(name, cholesky="unrolled")` traces MJX with `mmpo_jax.small_linalg`'s Cholesky factor and
+  solves (elementwise arithmetic) instead of jax.scipy.linalg's (cuSOLVER / cuBLAS batched calls on a
+  GPU); trajectories agree to rounding (`tests/test_small_linalg.py`). Default "jax" (or
+  $MMPO_JAX_CHOLESKY) until a GPU measurement says otherwise.
 - `point_mass` (TOY_NAMES) is a tiny pure-JAX task with the same interface, for fast CPU tests.
 """
 
 from __future__ import annotations
 
+import contextlib
+import os
 from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
 from flax import struct
+
+from mmpo_jax import small_linalg
 
 NAMES = (
     "halfcheetah",
@@ -242,9 +250,10 @@ def _set_solver_options(brax_env, solver_iterations, ls_iterations):
 class BraxEnv(Env):
     """A brax PipelineEnv (MJX backend) with our own time limit and fresh-key auto-reset."""
 
-    def __init__(self, name, brax_env, episode_length):
+    def __init__(self, name, brax_env, episode_length, cholesky="jax"):
         self.name = name
         self.brax_env = brax_env
+        self.cholesky = cholesky
         self.episode_length = int(episode_length)
         self.action_size = int(brax_env.action_size)
         # eval_shape: brax's observation_size runs an eager (slow, un-jitted) MJX reset.
@@ -256,15 +265,21 @@ class BraxEnv(Env):
         """The brax System (an mjx.Model); `sys.opt` holds the solver options."""
         return self.brax_env.sys
 
+    def _linalg(self):
+        """Where MJX's dense Cholesky factor and solves come from while this env traces."""
+        return small_linalg.unrolled_cholesky() if self.cholesky == "unrolled" else contextlib.nullcontext()
+
     def _reset_inner(self, key):
-        inner = self.brax_env.reset(key)
+        with self._linalg():
+            inner = self.brax_env.reset(key)
         inner = inner.replace(reward=jnp.zeros((), jnp.float32), done=jnp.zeros((), jnp.float32))
         return inner, inner.obs
 
     def _step_inner(self, inner, action):
         # brax envs update `state.metrics` in place; copy so the caller's state is untouched.
         inner = inner.replace(metrics=dict(inner.metrics), info=dict(inner.info))
-        out = self.brax_env.step(inner, action)
+        with self._linalg():
+            out = self.brax_env.step(inner, action)
         reward = jnp.asarray(out.reward, jnp.float32)
         done = jnp.asarray(out.done, jnp.float32)
         out = out.replace(reward=reward, done=done)
@@ -324,11 +339,18 @@ DEFAULT_LS_ITERATIONS = 8
 an H200 stepped hopper at batch 4096 3.3x faster (`benchmarks/`)."""
 
 
+CHOLESKY_CHOICES = ("jax", "unrolled")
+CHOLESKY_ENV_VAR = "MMPO_JAX_CHOLESKY"
+"""`make`'s default `cholesky` comes from this environment variable ("jax" when unset), so a whole
+process (a sweep, the benchmark and its child processes) can switch without new arguments."""
+
+
 def make(
     name: str,
     episode_length: int | None = None,
     solver_iterations: int | None = None,
     ls_iterations: int | None = DEFAULT_LS_ITERATIONS,
+    cholesky: str | None = None,
     **options,
 ) -> Env:
     """Build a task by name (NAMES or TOY_NAMES).
@@ -337,6 +359,9 @@ def make(
     solver_iterations / ls_iterations: MJX `opt.iterations` / `opt.ls_iterations`; None keeps
       brax's value (brax: ls_iterations=50), the default ls_iterations is DEFAULT_LS_ITERATIONS (8).
       Setting either for the toy is an error.
+    cholesky: where MJX's dense Cholesky factor / solves come from: "jax" (jax.scipy.linalg: LAPACK
+      on CPU, cuSOLVER / cuBLAS batched calls on GPU) or "unrolled" (`mmpo_jax.small_linalg`: the
+      same factorisation as fused elementwise arithmetic); None: $MMPO_JAX_CHOLESKY, else "jax".
     options: passed to the brax environment's constructor (e.g. reset_noise_scale) or to
       `PointMass` (speed, action_cost, terminate_distance).
     """
@@ -345,6 +370,9 @@ def make(
     length = DEFAULT_EPISODE_LENGTH[name] if episode_length is None else int(episode_length)
     if length < 1:
         raise ValueError(f"episode_length must be >= 1, got {length}")
+    cholesky = os.environ.get(CHOLESKY_ENV_VAR, "jax") if cholesky is None else cholesky
+    if cholesky not in CHOLESKY_CHOICES:
+        raise ValueError(f"unknown cholesky={cholesky!r}; choices: {CHOLESKY_CHOICES}")
     if name == "point_mass":
         if solver_iterations is not None or ls_iterations not in (None, DEFAULT_LS_ITERATIONS):
             raise ValueError("point_mass has no physics solver options")
@@ -356,4 +384,4 @@ def make(
 
         brax_env = brax_envs.get_environment(name, backend="mjx", **options)
     _set_solver_options(brax_env, solver_iterations, ls_iterations)
-    return BraxEnv(name, brax_env, length)
+    return BraxEnv(name, brax_env, length, cholesky)

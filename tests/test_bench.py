@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 
 from experiments import bench
+from mmpo_jax import envs
 
 TINY_TRAIN = ["runs=2", "num_envs=4", "steps_per_iter=32", "minibatch_size=16", "epochs=1", "iterations=2",
               "repeats=1", "total_steps=1024"]
@@ -298,3 +299,14 @@ def test_summarize_trace_unions_overlapping_events_per_process():
     assert gpu["events"] == 3 and gpu["busy_ms"] == pytest.approx(0.035) and gpu["span_ms"] == pytest.approx(0.12)
     assert out["2"]["events"] == 1  # a process without a name keeps its pid
     assert gpu["top"] == [["?", 3, pytest.approx(0.04)]]  # unnamed events, 3 of them, 40 us in all
+
+
+def test_cholesky_flag_is_checked_and_recorded(tmp_path, monkeypatch):
+    monkeypatch.delenv(envs.CHOLESKY_ENV_VAR, raising=False)
+    with pytest.raises(SystemExit, match="bad cholesky='lapack'"):
+        bench.main(["raw", "tasks=point_mass", "cholesky=lapack", f"out={tmp_path}"])
+    monkeypatch.setenv(envs.CHOLESKY_ENV_VAR, "jax")  # restored after the test (main sets it)
+    bench.main(["raw", "tasks=point_mass", "batches=1", "steps=2", "repeats=1", "cholesky=unrolled", f"out={tmp_path}"])
+    (path,) = [p for p in os.listdir(tmp_path) if p.endswith(".json") and p != "latest.json"]
+    with open(os.path.join(tmp_path, path)) as f:
+        assert json.load(f)["env"]["cholesky"] == "unrolled"
