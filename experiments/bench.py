@@ -69,7 +69,8 @@ Flags of train / brax_ppo / table3_4
   its own compiled program over the same R runs, and count the update program's kernels; see
   `prepare_split`; timed from the states the train row's calls reached), profile (1: one steady
   training call under jax.profiler.trace, its perfetto trace kept in <out>/profile-<task>/ and
-  summarised per process with its costliest kernels, `profile_call`),
+  summarised per process with its costliest kernels, `profile_call`; `raw_profile`: the same for
+  one raw call from the same env states, in <out>/profile-raw-<task>/),
   compile_workers (0: compile then time, task by task; K: K threads compile the train tasks
   while the main thread times what is ready: far shorter wall time; every row then records
   `background_compiles`, the compiles running beside its timing), early_compiles (1: start
@@ -1313,6 +1314,11 @@ def measure_train_task(flags, row, prep):
                                                     os.path.join(flags["out"], f"profile-{prep['task']}"))
             except Exception as err:  # the profile is extra: its failure must not lose the timings
                 row["train_profile"] = {"error": f"{type(err).__name__}: {err}"[:500]}
+            try:  # its peer: one raw call (same sequential steps) from the same env states
+                row["raw_profile"] = profile_call(prep["raw"]["compiled"], (flat_env_states(steady), _key(2)),
+                                                  os.path.join(flags["out"], f"profile-raw-{prep['task']}"))
+            except Exception as err:
+                row["raw_profile"] = {"error": f"{type(err).__name__}: {err}"[:500]}
         prep["raw"].pop("compiled", None)
     except Exception as err:
         row["error"] = f"{type(err).__name__}: {err}"[:2000]

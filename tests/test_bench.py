@@ -268,6 +268,9 @@ def test_train_split_times_collect_and_update_apart(tmp_path):
     host = [v for k, v in prof.items() if "CPU" in k]
     assert host and host[0]["events"] > 0 and 0 < host[0]["busy_ms"] <= host[0]["span_ms"] + 1e-9
     assert host[0]["top"] and all(count >= 1 and ms >= 0 for _, count, ms in host[0]["top"])
+    raw_prof = row["raw_profile"]
+    assert "error" not in raw_prof, raw_prof
+    assert any("CPU" in k and v["events"] > 0 for k, v in raw_prof.items())
     assert os.path.isdir(os.path.join(out, "profile-point_mass"))
     md = open(os.path.join(out, "cpu-throughput.md")).read()
     assert "an iteration's halves" in md and "| point_mass |" in md.split("an iteration's halves")[1]
