@@ -1075,7 +1075,7 @@ def prepare_split(static, env, hps, seed=0):
     return {"collect": collect_c, "update": update_c, "iteration": iteration_c, "rollout": rollout_c,
             "states": states, "batch": batch,
             "hps": hps, "collect_compile_s": collect_compile_s, "update_compile_s": update_compile_s,
-            "update_kernels": hlo_kernel_count(update_c)}
+            "update_kernels": hlo_kernel_count(update_c), "rollout_kernels": hlo_kernel_count(rollout_c)}
 
 
 def flat_env_states(states):
@@ -1095,13 +1095,15 @@ def measure_split(prep, repeats, steady=None, raw=None):
     steady env states (random actions), the peer of `rollout_s` per step."""
     states = steady if steady is not None else prep["states"]
     out = {"collect_compile_s": prep["collect_compile_s"], "update_compile_s": prep["update_compile_s"],
-           "update_kernels": prep["update_kernels"], "from_steady_states": steady is not None}
+           "update_kernels": prep["update_kernels"], "rollout_kernels": prep["rollout_kernels"],
+           "from_steady_states": steady is not None}
     batch = _block(prep["collect"](states, prep["hps"])) if steady is not None else prep["batch"]
     for name, args in (("rollout", (states, prep["hps"])), ("collect", (states, prep["hps"])),
                        ("update", (states, batch, prep["hps"])), ("iteration", (states, prep["hps"]))):
         out[f"{name}_s"] = min(_steady_times(lambda _: prep[name](*args), repeats))
     if raw is not None and steady is not None:
         compiled, steps = raw
+        out["raw_kernels"] = hlo_kernel_count(compiled)  # the rollout's peer, kernel for kernel
         times = []
         for i in range(max(repeats, 1) + 1):  # the first call is the warm-up; a fresh copy per call
             start = _block(flat_env_states(steady))  # (the runner donates its input), copied untimed

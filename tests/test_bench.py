@@ -258,6 +258,7 @@ def test_train_split_times_collect_and_update_apart(tmp_path):
     assert row["split_collect_s"] > 0 and row["split_update_s"] > 0 and row["split_iteration_s"] > 0
     assert row["split_rollout_s"] > 0 and row["split_from_steady_states"] is True
     assert row["split_raw_from_steady_step_ms"] > 0
+    assert row["split_rollout_kernels"]["fusions"] > 0 and row["split_raw_kernels"]["fusions"] > 0
     assert row["split_update_share"] == pytest.approx(
         row["split_update_s"] / (row["split_collect_s"] + row["split_update_s"]))
     k = row["split_update_kernels"]
