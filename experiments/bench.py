@@ -1080,8 +1080,7 @@ def prepare_split(static, env, hps, seed=0):
 
 def flat_env_states(states):
     """The R runs' collector env states [R, N, ...] as one raw-benchmark batch [R * N, ...] (copies)."""
-    return jax.tree.map(lambda x: jnp.array(x.reshape((x.shape[0] * x.shape[1],) + x.shape[2:]), copy=True),
-                        states.collector.env)  # (no -1: MJX keeps empty [..., 0] arrays)
+    return jax.tree.map(lambda x: jnp.array(x, copy=True), envs.merge_batch_axes(states.collector.env))
 
 
 def measure_split(prep, repeats, steady=None, raw=None):
@@ -1104,13 +1103,9 @@ def measure_split(prep, repeats, steady=None, raw=None):
     if raw is not None and steady is not None:
         compiled, steps = raw
         out["raw_kernels"] = hlo_kernel_count(compiled)  # the rollout's peer, kernel for kernel
-        times = []
-        for i in range(max(repeats, 1) + 1):  # the first call is the warm-up; a fresh copy per call
-            start = _block(flat_env_states(steady))  # (the runner donates its input), copied untimed
-            t0 = time.perf_counter()
-            _block(compiled(start, jax.random.fold_in(_key(1), i)))
-            times.append(time.perf_counter() - t0)
-        out["raw_from_steady_step_ms"] = 1e3 * min(times[1:]) / steps
+        times = _steady_times(lambda i, start: compiled(start, jax.random.fold_in(_key(1), i)), repeats,
+                              setup=lambda i: flat_env_states(steady))  # the runner donates its input
+        out["raw_from_steady_step_ms"] = 1e3 * min(times) / steps
     return out
 
 
@@ -1213,14 +1208,17 @@ def prepare_inner_raw(env, batch, steps, seed=0):
             "compile_s": time.perf_counter() - t0}
 
 
-def _steady_times(call, repeats):
-    """One warm-up `call(0)`, then the seconds of `repeats` (at least 1) blocked calls `call(i)`, i = 1.."""
-    _block(call(0))
+def _steady_times(call, repeats, setup=None):
+    """One warm-up `call(0)`, then the seconds of `repeats` (at least 1) blocked calls `call(i)`, i = 1..
+    setup: if given, `setup(i)` runs (blocked) before each call, untimed, and the call is `call(i, setup(i))`
+    (e.g. a fresh copy of a donated input)."""
     times = []
-    for i in range(1, max(repeats, 1) + 1):
+    for i in range(max(repeats, 1) + 1):
+        args = (_block(setup(i)),) if setup is not None else ()
         t0 = time.perf_counter()
-        _block(call(i))
-        times.append(time.perf_counter() - t0)
+        _block(call(i, *args))
+        if i:
+            times.append(time.perf_counter() - t0)
     return times
 
 

@@ -207,12 +207,19 @@ def _mjx_swimmer_class():
     return MJXSwimmer
 
 
+def merge_batch_axes(tree: Any) -> Any:
+    """Every leaf [R, N, ...] -> [R * N, ...] (sizes spelled out: MJX keeps empty [..., 0] arrays,
+    where a -1 cannot be inferred)."""
+    return jax.tree.map(lambda x: x.reshape((x.shape[0] * x.shape[1],) + x.shape[2:]), tree)
+
+
 def batched_step(env: "Env"):
     """`jax.vmap(env.step)` over [N] environments whose own vmap (over runs, configs, ...) steps ONE
     flat batch: under `vmap` the [R, N, ...] states are reshaped to [R * N, ...], stepped by one
     `vmap(env.step)` and reshaped back (`jax.custom_batching.custom_vmap`; nested vmaps flatten
     recursively). Same per-environment arithmetic as nested vmaps, which batch every MJX op over two
-    leading axes: on a 2-core CPU, IP and Reacher stepped 8-45% slower that way at 12 x 16 envs.
+    leading axes; on an H100 (benchmarks/, eighth session) training ran at the same speed and its
+    program compiled 19-32% faster.
 
     (states [N], actions [N, A]) -> (states [N], StepResult [N])."""
 
@@ -222,11 +229,10 @@ def batched_step(env: "Env"):
 
     @step.def_vmap
     def _flat(axis_size, in_batched, states, actions):
-        def flatten(x, batched):
-            x = x if batched else jnp.broadcast_to(x, (axis_size,) + x.shape)
-            return x.reshape((axis_size * x.shape[1],) + x.shape[2:])  # (no -1: MJX has [.., 0] arrays)
+        def batched(x, is_batched):
+            return x if is_batched else jnp.broadcast_to(x, (axis_size,) + x.shape)
 
-        args = jax.tree.map(flatten, (states, actions), tuple(in_batched))
+        args = merge_batch_axes(jax.tree.map(batched, (states, actions), tuple(in_batched)))
         n = jax.tree.leaves(args[1])[0].shape[0] // axis_size  # environments per batch member
         out = step(*args)
         out = jax.tree.map(lambda x: x.reshape((axis_size, n) + x.shape[1:]), out)
