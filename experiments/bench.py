@@ -6,6 +6,7 @@ Usage (key=value flags after a mode word):
     python -m experiments.bench raw tasks=all batches=1,4096 steps=50 repeats=2 out=$OUT
     python -m experiments.bench raw tasks=hopper batches=1024 ls_iterations=8,default
     python -m experiments.bench solver tasks=hopper,halfcheetah ls_iterations=8 batch=8 steps=150
+    python -m experiments.bench cholesky tasks=all batch=8 steps=300
 
 Modes
 - `raw`: per task, solver setting and batch size, a jitted `lax.scan` of `vmap(env.step)` over
@@ -15,6 +16,9 @@ Modes
 - `solver`: trajectory agreement of a solver setting with brax's default (max |dq| over a rollout of
   the same random actions) and CPU/GPU step latency of both: the check behind using
   `ls_iterations=8`.
+- `cholesky`: the same check for MJX's Cholesky factor / solves: per task, `jax` (the baseline),
+  `unrolled`, and `jax` again with every action moved by `perturb` (default 1e-6), the yardstick of
+  how far rounding-level changes carry in that task (chaotic tasks drift apart under either).
 - `train`: per task, env steps/s of this library's training loop (`jit(vmap(trainer.run))` over a
   chunk of `iterations` iterations for `runs` runs of `num_envs` envs) vs raw MJX stepping (random
   actions, `scan` of `vmap(env.step)`) at the same batch runs x num_envs and the same number of
@@ -38,14 +42,19 @@ Flags
   (every task gets the first batch size before any task gets the second), so put the sizes that
   matter most first; order=task_outer loops tasks outermost.
 - steps (default 100), repeats (default 3), seed (0).
+- perturb (cholesky mode; 1e-6): the action change of its yardstick row.
 - ls_iterations (default 8, the library's envs.DEFAULT_LS_ITERATIONS), solver_iterations (default:
   brax's): comma lists; `brax` (or `default`) = brax's unchanged setting (e.g. `ls_iterations=brax,8`).
   Every combination is measured.
 - command_buffers (1): XLA_FLAGS gets mmpo_jax.xla_flags.LOOP_COMMAND_BUFFERS (GPU while loops as
   CUDA-graph conditionals) before JAX starts, as experiments.sweep does; 0 leaves XLA_FLAGS alone.
-- cholesky (`jax`): MJX's dense Cholesky factor / solves, `jax` (jax.scipy.linalg: cuSOLVER / cuBLAS
-  batched calls on a GPU) or `unrolled` (mmpo_jax.small_linalg, fused elementwise arithmetic); set
-  for the whole process and its children through $MMPO_JAX_CHOLESKY (envs.CHOLESKY_ENV_VAR).
+- async_copies (1): 0 adds mmpo_jax.xla_flags.NO_ASYNC_COPIES to XLA_FLAGS before JAX starts (XLA
+  then leaves dynamic-(update-)slice copies synchronous; see hlo_loops); children inherit it.
+- cholesky (`default`): MJX's dense Cholesky factor / solves, `jax` (jax.scipy.linalg: cuSOLVER /
+  cuBLAS batched calls on a GPU) or `unrolled` (mmpo_jax.small_linalg, fused elementwise arithmetic)
+  for every task, set for the whole process and its children through $MMPO_JAX_CHOLESKY
+  (envs.CHOLESKY_ENV_VAR); `default` leaves the environment alone: envs.DEFAULT_CHOLESKY per task
+  unless $MMPO_JAX_CHOLESKY is set. Rows record each env's choice under `opt`.
 - disable (raw mode; `none`): comma list of MJX DisableBit sets ('+'-joined), e.g.
   `disable=none,contact,constraint`: where a step's latency goes (collision and contacts, the
   constraint solver). Diagnostic only: with parts switched off it is not the task.
@@ -131,7 +140,9 @@ DEFAULTS = {
     "seed": "0",
     "ls_iterations": "8",
     "command_buffers": "1",
-    "cholesky": "jax",
+    "cholesky": "default",
+    "async_copies": "1",
+    "perturb": "1e-6",
     "procs": "1",
     "disable": "none",
     "mps": "0",
@@ -180,7 +191,7 @@ DEFAULTS = {
 }
 
 
-MODES = ("raw", "solver", "train", "brax_ppo", "ours_ppo", "table3_4")
+MODES = ("raw", "solver", "cholesky", "train", "brax_ppo", "ours_ppo", "table3_4")
 
 
 def parse_flags(argv):
@@ -223,17 +234,18 @@ def environment_info():
         "host": platform.node(),
         "argv": sys.argv[1:],
         "xla_flags": os.environ.get("XLA_FLAGS", ""),
-        "cholesky": os.environ.get(envs.CHOLESKY_ENV_VAR, "jax"),
+        "cholesky": os.environ.get(envs.CHOLESKY_ENV_VAR) or "per task (envs.DEFAULT_CHOLESKY)",
     }
 
 
-def make_env(task, ls_iterations=None, solver_iterations=None, disable="none"):
+def make_env(task, ls_iterations=None, solver_iterations=None, disable="none", cholesky=None):
     """envs.make with solver options; `disable` ('none' or '+'-joined MJX DisableBit names, e.g.
     'contact' or 'constraint') switches physics parts off: a diagnostic of where a step's time goes,
-    not the task any more."""
+    not the task any more. cholesky: None = envs.make's default."""
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
-        env = envs.make(task, ls_iterations=ls_iterations, solver_iterations=solver_iterations)
+        env = envs.make(task, ls_iterations=ls_iterations, solver_iterations=solver_iterations,
+                        cholesky=cholesky)
     if disable != "none":
         from mujoco import mjx
 
@@ -249,11 +261,15 @@ def make_env(task, ls_iterations=None, solver_iterations=None, disable="none"):
 
 
 def _opt(env):
-    """The MJX solver options of an env (ours or brax's), None for the toy."""
+    """The MJX solver options of an env (ours or brax's) and, for ours, its Cholesky choice; None for
+    the toy."""
     if hasattr(env, "sys"):
         o = env.sys.opt
-        return {"iterations": int(o.iterations), "ls_iterations": int(o.ls_iterations),
-                "disableflags": int(o.disableflags)}
+        out = {"iterations": int(o.iterations), "ls_iterations": int(o.ls_iterations),
+               "disableflags": int(o.disableflags)}
+        if getattr(env, "cholesky", None):
+            out["cholesky"] = env.cholesky
+        return out
     return None
 
 
@@ -377,6 +393,8 @@ class Recorder:
         head += f"`python -m experiments.bench {' '.join(e['argv'])}`\n\n"
         if self.doc["mode"] == "raw":
             return head + raw_table(self.doc["results"]) + "\n"
+        if self.doc["mode"] == "cholesky":
+            return head + cholesky_table(self.doc["results"]) + "\n"
         return head + solver_table(self.doc["results"]) + "\n"
 
 
@@ -469,11 +487,13 @@ def run_raw(flags, rec):
                       flush=True)
 
 
-def _rollout_q(env, batch, steps, seed):
+def _rollout_q(env, batch, steps, seed, perturb=0.0):
     """jit rollout of fixed random actions -> (runner: (keys, actions) -> (q [T, B, nq],
-    rewards [T, B]), keys, actions)."""
+    rewards [T, B]), keys, actions). perturb: every action moves by +perturb (then clipped to
+    [-1, 1]): the same draws, a rounding-sized change."""
     rng = np.random.default_rng(seed)
-    actions = jnp.asarray(rng.uniform(-1, 1, (steps, batch, env.action_size)), jnp.float32)
+    actions = np.clip(rng.uniform(-1, 1, (steps, batch, env.action_size)) + perturb, -1.0, 1.0)
+    actions = jnp.asarray(actions, jnp.float32)
     keys = jax.random.split(_key(seed), batch)
 
     @jax.jit
@@ -489,6 +509,37 @@ def _rollout_q(env, batch, steps, seed):
     return run, keys, actions
 
 
+def _compare_row(env, batch, steps, seed, repeats, base=None, perturb=0.0):
+    """Roll `env` over the comparison's fixed actions; (row, (q, returns)). Against base = (q, returns)
+    of the baseline the row gets max |dq|, max |d return| (absolute and relative), bit_identical and
+    the first step where |dq| > 1e-6; the episode limit (1000) exceeds `steps` unless the task's is
+    shorter (reacher: 50), whose auto-resets then fall inside the window for both sides alike."""
+    run, keys, actions = _rollout_q(env, batch, steps, seed, perturb)
+    t0 = time.perf_counter()
+    q, rew = (np.asarray(x) for x in _block(run(keys, actions)))
+    first = time.perf_counter() - t0
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        _block(run(keys, actions))
+        times.append(time.perf_counter() - t0)
+    ret = rew.sum(0)  # [B] return of each env over the window
+    row = {"batch": batch, "steps": steps, "first_call_s": first, "best_s": min(times),
+           "step_latency_ms": 1e3 * min(times) / steps, "opt": _opt(env),
+           "mean_return": float(ret.mean())}
+    if base is None:
+        row.update(max_abs_dq=0.0, max_abs_dreturn=0.0)
+    else:
+        dq = np.abs(q - base[0])
+        row["max_abs_dreturn"] = float(np.abs(ret - base[1]).max())
+        row["max_rel_dreturn"] = float((np.abs(ret - base[1]) / np.maximum(np.abs(base[1]), 1e-6)).max())
+        row["max_abs_dq"] = float(dq.max())
+        row["bit_identical"] = bool(np.array_equal(q, base[0]))
+        row["first_step_diverging"] = int(np.argmax(dq.reshape(steps, -1).max(1) > 1e-6)) \
+            if dq.max() > 1e-6 else None
+    return row, (q, ret)
+
+
 def run_solver(flags, rec):
     """Compare solver settings with brax's default on the same actions and initial states."""
     tasks = task_list(flags["tasks"])
@@ -500,37 +551,48 @@ def run_solver(flags, rec):
     for task in tasks:
         base = None
         for it, ls in [(None, None)] + variants:
-            env = make_env(task, ls, it)
-            # episode limit 1000 > steps: no auto-reset inside the comparison window
-            run, keys, actions = _rollout_q(env, batch, steps, seed)
-            t0 = time.perf_counter()
-            q, rew = (np.asarray(x) for x in _block(run(keys, actions)))
-            first = time.perf_counter() - t0
-            times = []
-            for _ in range(repeats):
-                t0 = time.perf_counter()
-                _block(run(keys, actions))
-                times.append(time.perf_counter() - t0)
-            row = {"task": task, "ls_iterations": ls, "solver_iterations": it, "batch": batch,
-                   "steps": steps, "first_call_s": first, "best_s": min(times),
-                   "step_latency_ms": 1e3 * min(times) / steps,
-                   "opt": _opt(env)}
-            ret = rew.sum(0)  # [B] return of each env over the window
-            if base is None:
-                base, base_ret = q, ret
-                row["max_abs_dq"] = 0.0
-                row["max_abs_dreturn"] = 0.0
-            else:
-                dq = np.abs(q - base)
-                row["max_abs_dreturn"] = float(np.abs(ret - base_ret).max())
-                row["max_rel_dreturn"] = float((np.abs(ret - base_ret) / np.maximum(np.abs(base_ret), 1e-6)).max())
-                row["max_abs_dq"] = float(dq.max())
-                row["bit_identical"] = bool(np.array_equal(q, base))
-                row["first_step_diverging"] = int(np.argmax(dq.reshape(steps, -1).max(1) > 1e-6)) \
-                    if dq.max() > 1e-6 else None
+            row, out = _compare_row(make_env(task, ls, it), batch, steps, seed, repeats, base)
+            base = base or out
+            row.update(task=task, ls_iterations=ls, solver_iterations=it)
             rec.add(row)
             print(f"{task:26s} {_setting(row):14s} {row['step_latency_ms']:8.3f} ms/step  "
                   f"max|dq| {row['max_abs_dq']:.3g}", flush=True)
+
+
+def run_cholesky(flags, rec):
+    """envs.make's two Cholesky choices on the same actions and initial states (library solver
+    defaults), and the `jax` choice under a `perturb`-sized change of the actions as the yardstick."""
+    tasks = task_list(flags["tasks"])
+    batch, steps, seed = int(flags["batch"]), int(flags["steps"]), int(flags["seed"])
+    repeats, perturb = int(flags["repeats"]), float(flags["perturb"])
+    toys = [t for t in tasks if t not in envs.NAMES]
+    if toys:
+        raise SystemExit(f"cholesky mode compares MJX tasks; {toys} not in envs.NAMES={envs.NAMES}")
+    for task in tasks:
+        base = None
+        for chol, dx in (("jax", 0.0), ("unrolled", 0.0), ("jax", perturb)):
+            row, out = _compare_row(make_env(task, envs.DEFAULT_LS_ITERATIONS, cholesky=chol),
+                                    batch, steps, seed, repeats, base, dx)
+            base = base or out
+            row.update(task=task, cholesky=chol, perturb=dx, default=envs.DEFAULT_CHOLESKY[task])
+            rec.add(row)
+            print(f"{task:26s} {chol:9s} perturb {dx:<7g} {row['step_latency_ms']:8.3f} ms/step  "
+                  f"max|dq| {row['max_abs_dq']:.3g}  max|dR| {row['max_abs_dreturn']:.3g}", flush=True)
+
+
+def cholesky_table(rows):
+    lines = ["| task | cholesky | actions | ms/step | mean return | max abs dq vs jax | max abs d(return) "
+             "| max rel d(return) | first step with dq > 1e-6 | default |",
+             "|---|---|---|---:|---:|---:|---:|---:|---:|---|"]
+    for r in rows:
+        acts = "same" if not r["perturb"] else f"+{r['perturb']:g}"
+        rel = r.get("max_rel_dreturn")
+        first = r.get("first_step_diverging")
+        lines.append(f"| {r['task']} | {r['cholesky']} | {acts} | {r['step_latency_ms']:.3f} | "
+                     f"{r['mean_return']:.3f} | {r['max_abs_dq']:.3g} | {r['max_abs_dreturn']:.3g} | "
+                     f"{'(baseline)' if rel is None else f'{rel:.3g}'} | {'' if first is None else first} | "
+                     f"{r['default']} |")
+    return "\n".join(lines)
 
 
 def solver_table(rows):
@@ -1014,6 +1076,7 @@ def time_training(static, env, hps, iterations, repeats, seed=0):
 
 _FUSION = re.compile(r"= [^=]*\bfusion\(")
 _CUSTOM = re.compile(r"\bcustom-call\(")
+_ASYNC = re.compile(r"= [^=]*\b[\w-]+-start\(")  # fusion-start, async-start, copy-start, ...
 
 
 def _hlo_computations(text: str) -> dict[str, str]:
@@ -1043,8 +1106,27 @@ def hlo_kernel_count(compiled) -> dict[str, int]:
     step = _hlo_computations(text).get(max(loops)[1], "") if loops else None
     return {"fusions": len(_FUSION.findall(text)), "custom_calls": len(_CUSTOM.findall(text)),
             "while_loops": len(re.findall(r"\bwhile\(", text)),
+            "async_starts": len(_ASYNC.findall(text)),
             "step_fusions": len(_FUSION.findall(step)) if step is not None else -1,
             "step_custom_calls": len(_CUSTOM.findall(step)) if step is not None else -1}
+
+
+def hlo_loops(compiled) -> list[dict]:
+    """Every while loop of a compiled program's optimised HLO: its known trip count (None when not
+    stated), the fusions and async starts (`fusion-start`, `async-start`, ...) in its body itself,
+    and its nested loops. On a GPU with loop command buffers, a loop whose body (or a nested body)
+    holds an async start ran host-driven in jax 0.11.2: the host launches the body's CUDA graph and
+    reads the condition back every trip (benchmarks/README.md, ninth session)."""
+    text = compiled.as_text() or ""
+    comps = _hlo_computations(text)
+    loops = []
+    for body, line in ((m.group(1), m.group(0)) for m in re.finditer(r"while\(.*?body=%([\w.\-]+).*", text)):
+        trips = re.search(r'known_trip_count":\{"n":"(\d+)"', line)
+        code = comps.get(body, "")
+        loops.append({"body": body, "trips": int(trips.group(1)) if trips else None,
+                      "fusions": len(_FUSION.findall(code)), "async_starts": len(_ASYNC.findall(code)),
+                      "nested_loops": len(re.findall(r"\bwhile\(", code))})
+    return loops
 
 
 def prepare_split(static, env, hps, seed=0):
@@ -1270,6 +1352,8 @@ def prepare_train_task(flags, task):
                 "train": prepare_training(static, env, hps, row["iterations"])}
         if flags["inner"] == "1" and hasattr(env, "brax_env"):
             prep["inner"] = prepare_inner_raw(env, row["batch"], row["sequential_env_steps"])
+        row["train_loops"] = hlo_loops(prep["train"]["compiled"])  # which loops hold async copies
+        row["raw_loops"] = hlo_loops(prep["raw"]["compiled"])
         if flags["split"] == "1":
             prep["split"] = prepare_split(static, env, hps)
         row["prepare_s"] = time.perf_counter() - t0
@@ -1899,9 +1983,14 @@ def main(argv=None):
     mode, flags = parse_flags(words)
     if flags["command_buffers"] == "1":  # before the backend starts; subprocesses inherit it
         xla_flags.enable_loop_command_buffers()
-    if flags["cholesky"] not in envs.CHOLESKY_CHOICES:
-        raise SystemExit(f"bad cholesky={flags['cholesky']!r}; choices: {envs.CHOLESKY_CHOICES}")
-    os.environ[envs.CHOLESKY_ENV_VAR] = flags["cholesky"]  # every envs.make here and in the children
+    if flags["async_copies"] not in ("0", "1"):
+        raise SystemExit(f"bad async_copies={flags['async_copies']!r}; choices: ('0', '1')")
+    if flags["async_copies"] == "0":
+        xla_flags.disable_async_copies()
+    if flags["cholesky"] not in ("default", *envs.CHOLESKY_CHOICES):
+        raise SystemExit(f"bad cholesky={flags['cholesky']!r}; choices: {('default', *envs.CHOLESKY_CHOICES)}")
+    if flags["cholesky"] != "default":
+        os.environ[envs.CHOLESKY_ENV_VAR] = flags["cholesky"]  # every envs.make here and in the children
     procs = int(flags["procs"])
     if flags["_sync"]:
         _TURN = GpuTurn(flags["_sync"], flags["_procs"], flags["_index"],
@@ -1915,17 +2004,17 @@ def main(argv=None):
     bad = [m for m in modes if m not in MODES]
     if bad or not modes:
         raise SystemExit(f"unknown mode {bad or mode!r}; use one of {', '.join(MODES)} (comma-joined)")
-    if modes in (["raw"], ["solver"]):
+    if modes in (["raw"], ["solver"], ["cholesky"]):
         rec = Recorder(flags["out"], mode, flags)
         if mode == "raw" and procs > 1 and not flags["_sync"]:
             merge_raw_children(run_children("raw", flags, words)[0], rec)
         else:
-            (run_raw if mode == "raw" else run_solver)(flags, rec)
+            {"raw": run_raw, "solver": run_solver, "cholesky": run_cholesky}[mode](flags, rec)
         print(f"\nwrote {rec.json_path} and {rec.md_path}\n")
         print(rec.markdown(), flush=True)
         return
-    if "raw" in modes or "solver" in modes:
-        raise SystemExit("raw and solver run alone (their own files)")
+    if {"raw", "solver", "cholesky"} & set(modes):
+        raise SystemExit("raw, solver and cholesky run alone (their own files)")
     for cat in (DeprecationWarning, FutureWarning):  # brax / MJX deprecations, also in compile threads
         warnings.filterwarnings("ignore", category=cat)
     install_compile_counter()

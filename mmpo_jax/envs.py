@@ -27,10 +27,11 @@ Conventions (SPEC sections 7 and 8):
   `opt.iterations` / `opt.ls_iterations`; None leaves brax's setting unchanged (brax's MJX models
   keep MuJoCo's `ls_iterations=50`, the XML's `solver_maxls` never reaches MJX). The default is
   `ls_iterations=DEFAULT_LS_ITERATIONS` (8): same trajectories, a fraction of the step latency.
-- `make(name, cholesky="unrolled")` traces MJX with `mmpo_jax.small_linalg`'s Cholesky factor and
-  solves (elementwise arithmetic) instead of jax.scipy.linalg's (cuSOLVER / cuBLAS batched calls on a
-  GPU); trajectories agree to rounding (`tests/test_small_linalg.py`). Default "jax" (or
-  $MMPO_JAX_CHOLESKY) until a GPU measurement says otherwise.
+- MJX's dense Cholesky factor and solves (`cholesky=`): `mmpo_jax.small_linalg`'s unrolled
+  elementwise version ("unrolled") or jax.scipy.linalg's ("jax": LAPACK on CPU, cuSOLVER / cuBLAS
+  batched calls on GPU). `DEFAULT_CHOLESKY` picks per task from GPU measurements ("unrolled" on six
+  tasks, "jax" on halfcheetah); $MMPO_JAX_CHOLESKY overrides it for every task. Trajectories agree
+  to rounding (`tests/test_small_linalg.py`, `python -m experiments.bench cholesky`).
 - `point_mass` (TOY_NAMES) is a tiny pure-JAX task with the same interface, for fast CPU tests.
 """
 
@@ -347,8 +348,30 @@ an H200 stepped hopper at batch 4096 3.3x faster (`benchmarks/`)."""
 
 CHOLESKY_CHOICES = ("jax", "unrolled")
 CHOLESKY_ENV_VAR = "MMPO_JAX_CHOLESKY"
-"""`make`'s default `cholesky` comes from this environment variable ("jax" when unset), so a whole
-process (a sweep, the benchmark and its child processes) can switch without new arguments."""
+"""When set, $MMPO_JAX_CHOLESKY (one of CHOLESKY_CHOICES) replaces `DEFAULT_CHOLESKY` for every task
+`make` builds without an explicit `cholesky=`, so a whole process (a sweep, the benchmark and its
+child processes) can switch without new arguments."""
+
+DEFAULT_CHOLESKY = {name: "unrolled" for name in NAMES} | {"halfcheetah": "jax", "point_mass": "jax"}
+"""`make`'s per-task `cholesky` when neither the argument nor $MMPO_JAX_CHOLESKY says otherwise.
+
+"unrolled" where a GPU measured it faster. H100 (jax 0.11.2, one call, batch 192 = 12 runs x 16 envs,
+`benchmarks/nvidia-h100-2026-12-16-s9-chol/`), raw env steps/s jax -> unrolled and MMPO training
+env steps/s jax -> unrolled: inverted_pendulum 169,764 -> 306,787 and 137,019 -> 196,212;
+inverted_double_pendulum 167,237 -> 271,265 and 114,895 -> 174,508; reacher 120,552 -> 189,375 and
+92,334 -> 123,488; swimmer 58,128 -> 83,824 and 42,639 -> 56,808; hopper 38,267 -> 48,603 and
+35,045 -> 40,813. H200, raw at batch 192: walker2d 30,166 -> 35,998. halfcheetah keeps "jax": no GPU
+measurement finished, and on a 2-core CPU its step was 42% slower unrolled. point_mass has no MJX."""
+
+
+def resolve_cholesky(name: str, cholesky: str | None = None) -> str:
+    """The Cholesky choice `make(name, cholesky=...)` uses: the argument, else $MMPO_JAX_CHOLESKY,
+    else DEFAULT_CHOLESKY[name]. Raises ValueError naming the bad value and CHOLESKY_CHOICES."""
+    if cholesky is None:
+        cholesky = os.environ.get(CHOLESKY_ENV_VAR) or DEFAULT_CHOLESKY[name]
+    if cholesky not in CHOLESKY_CHOICES:
+        raise ValueError(f"unknown cholesky={cholesky!r}; choices: {CHOLESKY_CHOICES}")
+    return cholesky
 
 
 def make(
@@ -367,7 +390,8 @@ def make(
       Setting either for the toy is an error.
     cholesky: where MJX's dense Cholesky factor / solves come from: "jax" (jax.scipy.linalg: LAPACK
       on CPU, cuSOLVER / cuBLAS batched calls on GPU) or "unrolled" (`mmpo_jax.small_linalg`: the
-      same factorisation as fused elementwise arithmetic); None: $MMPO_JAX_CHOLESKY, else "jax".
+      same factorisation as fused elementwise arithmetic); None: $MMPO_JAX_CHOLESKY, else
+      DEFAULT_CHOLESKY[name] (`resolve_cholesky`).
     options: passed to the brax environment's constructor (e.g. reset_noise_scale) or to
       `PointMass` (speed, action_cost, terminate_distance).
     """
@@ -376,9 +400,7 @@ def make(
     length = DEFAULT_EPISODE_LENGTH[name] if episode_length is None else int(episode_length)
     if length < 1:
         raise ValueError(f"episode_length must be >= 1, got {length}")
-    cholesky = os.environ.get(CHOLESKY_ENV_VAR, "jax") if cholesky is None else cholesky
-    if cholesky not in CHOLESKY_CHOICES:
-        raise ValueError(f"unknown cholesky={cholesky!r}; choices: {CHOLESKY_CHOICES}")
+    cholesky = resolve_cholesky(name, cholesky)
     if name == "point_mass":
         if solver_iterations is not None or ls_iterations not in (None, DEFAULT_LS_ITERATIONS):
             raise ValueError("point_mass has no physics solver options")

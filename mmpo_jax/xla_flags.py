@@ -15,6 +15,13 @@ from __future__ import annotations
 import os
 
 LOOP_COMMAND_BUFFERS = "--xla_gpu_enable_command_buffer=+WHILE,+CONDITIONAL"
+ASYNC_COPY_PASSES = ("gpu-copy-async-wrapper", "dynamic-slice-copy-fusion-async-wrapper")
+NO_ASYNC_COPIES = f"--xla_disable_hlo_passes={','.join(ASYNC_COPY_PASSES)}"
+"""Opt-in, not yet measured. XLA (jax 0.11.2) wraps a loop's pure-copy dynamic-(update-)slices, such as
+a scan stacking its outputs or taking a minibatch, in async start/done pairs. Every training loop
+whose body held one ran host-driven on an H100 (one CUDA-graph launch and a condition read-back per
+trip), while the raw env loop, which has none, ran as one graph (`benchmarks/README.md`, ninth
+session). These passes are the two that create such pairs."""
 OPT_OUT = "MMPO_JAX_COMMAND_BUFFERS"
 
 
@@ -33,3 +40,17 @@ def enable_loop_command_buffers(environ=os.environ) -> bool:
         return False
     environ["XLA_FLAGS"] = with_loop_command_buffers(environ.get("XLA_FLAGS", ""))
     return LOOP_COMMAND_BUFFERS in environ["XLA_FLAGS"]
+
+
+def disable_async_copies(environ=os.environ) -> None:
+    """Add ASYNC_COPY_PASSES to environ["XLA_FLAGS"]'s --xla_disable_hlo_passes list (created if
+    absent), before the first JAX computation. Child processes inherit it."""
+    flags = environ.get("XLA_FLAGS", "").split()
+    for i, f in enumerate(flags):
+        if f.startswith("--xla_disable_hlo_passes="):
+            names = [n for n in f.split("=", 1)[1].split(",") if n]
+            flags[i] = "--xla_disable_hlo_passes=" + ",".join(names + [n for n in ASYNC_COPY_PASSES if n not in names])
+            break
+    else:
+        flags.append(NO_ASYNC_COPIES)
+    environ["XLA_FLAGS"] = " ".join(flags)

@@ -314,3 +314,24 @@ def test_cholesky_flag_is_checked_and_recorded(tmp_path, monkeypatch):
     (path,) = [p for p in os.listdir(tmp_path) if p.endswith(".json") and p != "latest.json"]
     with open(os.path.join(tmp_path, path)) as f:
         assert json.load(f)["env"]["cholesky"] == "unrolled"
+    monkeypatch.delenv(envs.CHOLESKY_ENV_VAR)
+    bench.main(["raw", "tasks=point_mass", "batches=1", "steps=2", "repeats=1", f"out={tmp_path}", "tag=d"])
+    (path,) = [p for p in os.listdir(tmp_path) if p.endswith("-d.json")]
+    with open(os.path.join(tmp_path, path)) as f:
+        assert json.load(f)["env"]["cholesky"].startswith("per task")  # `default` leaves it to envs
+    assert envs.CHOLESKY_ENV_VAR not in os.environ
+
+
+def test_cholesky_mode_compares_the_two_factorisations_against_a_perturbation(tmp_path):
+    with pytest.raises(SystemExit, match="point_mass"):
+        bench.main(["cholesky", "tasks=point_mass", f"out={tmp_path}"])
+    bench.main(["cholesky", "tasks=inverted_pendulum", "batch=2", "steps=40", "repeats=1", f"out={tmp_path}"])
+    (path,) = [p for p in os.listdir(tmp_path) if p.endswith("-cholesky.json")]
+    with open(os.path.join(tmp_path, path)) as f:
+        base, unrolled, nudged = json.load(f)["results"]
+    assert (base["cholesky"], unrolled["cholesky"], nudged["cholesky"]) == ("jax", "unrolled", "jax")
+    assert base["opt"]["cholesky"] == "jax" and unrolled["opt"]["cholesky"] == "unrolled"
+    assert unrolled["max_abs_dq"] < 1e-4 and unrolled["max_abs_dreturn"] < 1e-3
+    assert nudged["perturb"] == 1e-6 and nudged["max_abs_dq"] > 0.0 and not nudged["bit_identical"]
+    md = open(os.path.join(tmp_path, path[:-5] + ".md")).read()
+    assert "| inverted_pendulum | unrolled | same |" in md and "| +1e-06 |" in md
