@@ -552,7 +552,7 @@ def run_solver(flags, rec):
         base = None
         for it, ls in [(None, None)] + variants:
             row, out = _compare_row(make_env(task, ls, it), batch, steps, seed, repeats, base)
-            base = base or out
+            base = out if base is None else base
             row.update(task=task, ls_iterations=ls, solver_iterations=it)
             rec.add(row)
             print(f"{task:26s} {_setting(row):14s} {row['step_latency_ms']:8.3f} ms/step  "
@@ -573,7 +573,7 @@ def run_cholesky(flags, rec):
         for chol, dx in (("jax", 0.0), ("unrolled", 0.0), ("jax", perturb)):
             row, out = _compare_row(make_env(task, envs.DEFAULT_LS_ITERATIONS, cholesky=chol),
                                     batch, steps, seed, repeats, base, dx)
-            base = base or out
+            base = out if base is None else base
             row.update(task=task, cholesky=chol, perturb=dx, default=envs.DEFAULT_CHOLESKY[task])
             rec.add(row)
             print(f"{task:26s} {chol:9s} perturb {dx:<7g} {row['step_latency_ms']:8.3f} ms/step  "

@@ -222,6 +222,17 @@ def merge_host_parts(parts: list[dict[str, np.ndarray]], C: int, S: int) -> dict
 
 # ------------------------------------------------------------------------------------- one job
 
+
+def env_identity(env) -> dict:
+    """Env settings a run's checkpoints must match besides its StaticConfig: MJX's Cholesky choice
+    (`envs.make`'s `cholesky`; rounding-level differences, but a resumed run must end where the
+    uninterrupted one would). Stored only when it is not "jax", the choice of every run before
+    envs.DEFAULT_CHOLESKY, so those checkpoints still resume under MMPO_JAX_CHOLESKY=jax and, under
+    another choice, refuse with an error naming `cholesky`."""
+    choice = getattr(env, "cholesky", "jax")
+    return {} if choice == "jax" else {"cholesky": choice}
+
+
 def run_job(spec: SweepSpec, task: str, group, runs: range, ck_dir: str, progress: Progress, stop: dict,
             devices: list) -> dict:
     """Train runs `runs` (flat indices into configs x seeds) of one group on one task, evaluate them.
@@ -264,7 +275,7 @@ def run_job(spec: SweepSpec, task: str, group, runs: range, ck_dir: str, progres
     names = sorted(jax.eval_shape(lambda s, h: vrun(1)(s, h)[1], states, hps))
 
     meta = {"task": task, "group": group.name, "algo": group.algo, "static": static.identity(),
-            "points": files.jsonable(group.points), "seeds": spec.seeds}
+            "points": files.jsonable(group.points), "seeds": spec.seeds, **env_identity(trainer.env)}
     if r != C * S:
         meta["runs"] = [runs.start, runs.stop]
     ck = Checkpointer(ck_dir, metadata=meta)

@@ -361,7 +361,8 @@ env steps/s jax -> unrolled: inverted_pendulum 169,764 -> 306,787 and 137,019 ->
 inverted_double_pendulum 167,237 -> 271,265 and 114,895 -> 174,508; reacher 120,552 -> 189,375 and
 92,334 -> 123,488; swimmer 58,128 -> 83,824 and 42,639 -> 56,808; hopper 38,267 -> 48,603 and
 35,045 -> 40,813. H200, raw at batch 192: walker2d 30,166 -> 35,998. halfcheetah keeps "jax": no GPU
-measurement finished, and on a 2-core CPU its step was 42% slower unrolled. point_mass has no MJX."""
+measurement finished, and CPU timings of it disagreed (2-core CPU: 42% slower unrolled in the
+eighth session, 15% faster in the ninth). point_mass has no MJX."""
 
 
 def resolve_cholesky(name: str, cholesky: str | None = None) -> str:

@@ -49,7 +49,8 @@ def disable_async_copies(environ=os.environ) -> None:
     for i, f in enumerate(flags):
         if f.startswith("--xla_disable_hlo_passes="):
             names = [n for n in f.split("=", 1)[1].split(",") if n]
-            flags[i] = "--xla_disable_hlo_passes=" + ",".join(names + [n for n in ASYNC_COPY_PASSES if n not in names])
+            names += [n for n in ASYNC_COPY_PASSES if n not in names]
+            flags[i] = "--xla_disable_hlo_passes=" + ",".join(names)
             break
     else:
         flags.append(NO_ASYNC_COPIES)

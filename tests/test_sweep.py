@@ -218,3 +218,21 @@ def test_corrupt_checkpoint_exit_2(tmp_path, monkeypatch, capsys):
     with pytest.raises(SystemExit) as e:
         _run(tmp_path, "run")
     assert e.value.code == 2
+
+
+def test_checkpoints_name_the_cholesky_choice_and_refuse_another(tmp_path):
+    import warnings
+
+    from experiments import runner
+    from mmpo_jax import envs
+    from mmpo_jax.checkpoint import CheckpointError, Checkpointer
+
+    assert runner.env_identity(envs.make("point_mass")) == {}  # no MJX: nothing to match
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        assert runner.env_identity(envs.make("inverted_pendulum", cholesky="jax")) == {}
+        assert runner.env_identity(envs.make("inverted_pendulum", cholesky="unrolled")) == {"cholesky": "unrolled"}
+    tree = {"x": np.arange(3.0, dtype=np.float32)}
+    Checkpointer(tmp_path, metadata={"task": "t"}).save(1, tree)  # written with jax's Cholesky
+    with pytest.raises(CheckpointError, match="cholesky: expected unrolled"):
+        Checkpointer(tmp_path, metadata={"task": "t", "cholesky": "unrolled"}).restore(tree, 1)
