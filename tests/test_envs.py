@@ -268,7 +268,8 @@ def test_batched_step_flattens_outer_vmaps_without_changing_a_bit(name):
     vmap(vmap(env.step)) exactly, with batched or shared (unbatched) actions and two outer vmaps."""
     env = envs.make(name)
     r, n = 3, 4
-    flat = jax.vmap(env.reset)(jax.random.split(jax.random.PRNGKey(0), r * n))
+    # jitted: op-by-op MJX (many tiny ops with the unrolled Cholesky) made this test 87 s, now 51 s
+    flat = jax.jit(jax.vmap(env.reset))(jax.random.split(jax.random.PRNGKey(0), r * n))
     states = jax.tree.map(lambda x: x.reshape((r, n) + x.shape[1:]), flat)
     actions = jax.random.uniform(jax.random.PRNGKey(1), (r, n, env.action_size), minval=-1.0, maxval=1.0)
     step = envs.batched_step(env)
