@@ -1077,6 +1077,7 @@ def time_training(static, env, hps, iterations, repeats, seed=0):
 _FUSION = re.compile(r"= [^=]*\bfusion\(")
 _CUSTOM = re.compile(r"\bcustom-call\(")
 _ASYNC = re.compile(r"= [^=]*\b[\w-]+-start\(")  # fusion-start, async-start, copy-start, ...
+_WHILE = re.compile(r"\bwhile\(")
 
 
 def _hlo_computations(text: str) -> dict[str, str]:
@@ -1093,6 +1094,15 @@ def _hlo_computations(text: str) -> dict[str, str]:
     return comps
 
 
+def _while_loops(text: str) -> list[tuple[str, int | None]]:
+    """(body computation name, known trip count or None) of every while instruction in HLO text."""
+    out = []
+    for m in re.finditer(r"while\(.*?body=%([\w.\-]+).*", text):
+        trips = re.search(r'known_trip_count":\{"n":"(\d+)"', m.group(0))
+        out.append((m.group(1), int(trips.group(1)) if trips else None))
+    return out
+
+
 def hlo_kernel_count(compiled) -> dict[str, int]:
     """Fusion and custom-call instructions (e.g. cuBLAS gemms) and while loops in a compiled program's
     optimised HLO text, each counted once (a while body's kernels once, not per trip); other
@@ -1101,11 +1111,10 @@ def hlo_kernel_count(compiled) -> dict[str, int]:
     minibatch; -1 when no loop states its trip count). A proxy for the per-step launch cost on a GPU;
     on a CPU the fusion decisions differ."""
     text = compiled.as_text() or ""
-    loops = [(int(n), body) for body, n in
-             re.findall(r"while\(.*?body=%([\w.\-]+).*?known_trip_count\":\{\"n\":\"(\d+)\"", text)]
+    loops = [(n, body) for body, n in _while_loops(text) if n is not None]
     step = _hlo_computations(text).get(max(loops)[1], "") if loops else None
     return {"fusions": len(_FUSION.findall(text)), "custom_calls": len(_CUSTOM.findall(text)),
-            "while_loops": len(re.findall(r"\bwhile\(", text)),
+            "while_loops": len(_WHILE.findall(text)),
             "async_starts": len(_ASYNC.findall(text)),
             "step_fusions": len(_FUSION.findall(step)) if step is not None else -1,
             "step_custom_calls": len(_CUSTOM.findall(step)) if step is not None else -1}
@@ -1119,14 +1128,9 @@ def hlo_loops(compiled) -> list[dict]:
     reads the condition back every trip (benchmarks/README.md, ninth session)."""
     text = compiled.as_text() or ""
     comps = _hlo_computations(text)
-    loops = []
-    for body, line in ((m.group(1), m.group(0)) for m in re.finditer(r"while\(.*?body=%([\w.\-]+).*", text)):
-        trips = re.search(r'known_trip_count":\{"n":"(\d+)"', line)
-        code = comps.get(body, "")
-        loops.append({"body": body, "trips": int(trips.group(1)) if trips else None,
-                      "fusions": len(_FUSION.findall(code)), "async_starts": len(_ASYNC.findall(code)),
-                      "nested_loops": len(re.findall(r"\bwhile\(", code))})
-    return loops
+    return [{"body": body, "trips": trips, "fusions": len(_FUSION.findall(code)),
+             "async_starts": len(_ASYNC.findall(code)), "nested_loops": len(_WHILE.findall(code))}
+            for body, trips in _while_loops(text) for code in [comps.get(body, "")]]
 
 
 def prepare_split(static, env, hps, seed=0):

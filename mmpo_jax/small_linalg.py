@@ -70,11 +70,16 @@ def cho_solve_lower(low: jax.Array, b: jax.Array) -> jax.Array:
     return jnp.stack(x, -1 if vector else -2)
 
 
+def _unrolled(x: jax.Array) -> bool:
+    """Whether this module factors / solves with x [..., n, n]: floating point, n <= MAX_UNROLLED."""
+    return x.shape[-1] <= MAX_UNROLLED and jnp.issubdtype(x.dtype, jnp.floating)
+
+
 def cho_factor(a, lower: bool = False, overwrite_a: bool = False, check_finite: bool = True):
     """`jax.scipy.linalg.cho_factor`'s contract: (c, lower), c the lower factor L or the upper L^T
     (zeros in the other triangle)."""
     a = jnp.asarray(a)
-    if a.shape[-1] > MAX_UNROLLED or not jnp.issubdtype(a.dtype, jnp.floating):
+    if not _unrolled(a):
         return _JAX_CHO_FACTOR(a, lower=lower, overwrite_a=overwrite_a, check_finite=check_finite)
     low = cholesky_lower(a)
     return (low if lower else jnp.swapaxes(low, -1, -2)), lower
@@ -84,7 +89,7 @@ def cho_solve(c_and_lower, b, overwrite_b: bool = False, check_finite: bool = Tr
     """`jax.scipy.linalg.cho_solve`'s contract: x with a x = b for (c, lower) from `cho_factor`."""
     c, lower = c_and_lower
     c, b = jnp.asarray(c), jnp.asarray(b)
-    if c.shape[-1] > MAX_UNROLLED or not jnp.issubdtype(c.dtype, jnp.floating):
+    if not _unrolled(c):
         return _JAX_CHO_SOLVE(c_and_lower, b, overwrite_b=overwrite_b, check_finite=check_finite)
     return cho_solve_lower(c if lower else jnp.swapaxes(c, -1, -2), b)
 
