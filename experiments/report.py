@@ -2,6 +2,7 @@
 
     python -m experiments.report RUN_DIR                 # regenerate RUN_DIR's summary and plots
     python -m experiments.report RUN_A RUN_B --out DIR   # merge runs of one preset (split by task)
+    python -m experiments.report NEW --baseline BASE     # is NEW no worse than BASE? (comparison.md)
 
 Reads `config.json`, `results.json` and `metrics.npz` (experiments/runner.py writes them) and writes
 `summary.md`, `summary.csv`, `normalized.csv` (grids: Table 3.3-style score) and `plots/returns.png`,
@@ -209,6 +210,83 @@ def bootstrap_normalized(data, resamples: int = 2000, seed: int = 0, level: floa
     return {lab: {"lo": float(np.nanquantile(avg[:, i], q)) if counts[i] else math.nan,
                   "hi": float(np.nanquantile(avg[:, i], 1.0 - q)) if counts[i] else math.nan,
                   "p_best": float(best[i] / resamples)} for i, lab in enumerate(labels)}
+
+
+def noninferiority_rows(base, new, margin: float = 0.1, level: float = 0.95, resamples: int = 10000,
+                        seed: int = 0) -> list[dict[str, Any]]:
+    """Is `new` no worse than `base`? Per task x configuration label found in both (e.g. the same preset
+    with 8 vs 16 environments per run; issue 6 target 4).
+
+    d = mean(new) - mean(base) over each side's finite seeds (sampled-action final return). Its
+    one-sided lower bound `lo` is the (1 - level) quantile of d over `resamples` bootstraps that
+    resample both sides' seeds independently. Both are also given normalised by the task's span
+    (best configuration mean of `base` - random, as in `final_rows`). Verdict "no worse" when
+    lo / span >= -margin (a non-inferiority margin of `margin` of the random-to-best range), "worse"
+    when even the upper bound (the `level` quantile) is below -margin * span, else "not shown".
+    """
+    rng = np.random.default_rng(seed)
+    base_rows = {(r["task"], r["label"]): r for r in final_rows(base)}
+    best = {}
+    for r in base_rows.values():
+        if math.isfinite(r["sampled_mean"]):
+            best[r["task"]] = max(best.get(r["task"], -math.inf), r["sampled_mean"])
+
+    def seeds_of(data, task, label):
+        for g in data["groups"]:
+            if g["task"] == task and label in g["labels"]:
+                c = g["labels"].index(label)
+                return _finite_seeds(g["sampled"][c], ~np.asarray(g["nan"][c], bool))
+        return None
+
+    out = []
+    for task in base["tasks"]:
+        if task not in new["tasks"]:
+            continue
+        for label in labels_in_order(base):
+            xb, xn = seeds_of(base, task, label), seeds_of(new, task, label)
+            if xb is None or xn is None:
+                continue
+            span = best.get(task, math.nan) - base["random"][task]["mean"]
+            row = {"task": task, "label": label, "base_n": int(xb.size), "new_n": int(xn.size),
+                   "base_mean": float(xb.mean()) if xb.size else math.nan,
+                   "base_std": float(xb.std()) if xb.size else math.nan,
+                   "new_mean": float(xn.mean()) if xn.size else math.nan,
+                   "new_std": float(xn.std()) if xn.size else math.nan, "span": span, "margin": margin,
+                   "level": level}
+            if xb.size < 2 or xn.size < 2 or not span > 0:
+                row.update(diff=row["new_mean"] - row["base_mean"], lo=math.nan, hi=math.nan,
+                           diff_norm=math.nan, lo_norm=math.nan, verdict="not shown (too few seeds)")
+                out.append(row)
+                continue
+            boot = (xn[rng.integers(0, xn.size, (resamples, xn.size))].mean(1)
+                    - xb[rng.integers(0, xb.size, (resamples, xb.size))].mean(1))
+            lo, hi = float(np.quantile(boot, 1 - level)), float(np.quantile(boot, level))
+            diff = row["new_mean"] - row["base_mean"]
+            verdict = ("no worse" if lo / span >= -margin else "worse" if hi / span < -margin else "not shown")
+            row.update(diff=diff, lo=lo, hi=hi, diff_norm=diff / span, lo_norm=lo / span, verdict=verdict)
+            out.append(row)
+    return out
+
+
+def noninferiority_markdown(base, new, rows) -> str:
+    """comparison.md: the rows of `noninferiority_rows` with both sides' commands."""
+    if not rows:
+        return "# No worse?\n\nNo task x configuration is in both runs.\n"
+    r0 = rows[0]
+    lines = ["# Is the new run no worse than the base run?", "",
+             f"- base: `{base['command']}` ({', '.join(base['dirs'])})",
+             f"- new: `{new['command']}` ({', '.join(new['dirs'])})", "",
+             f"Sampled-action final return, mean ± std (ddof 0) over finite seeds. d = new - base; lo = its "
+             f"one-sided {r0['level']:.0%} bootstrap lower bound. Normalised by the task's span (best base "
+             f"configuration - random). \"no worse\": lo / span >= -{r0['margin']:g}; \"worse\": even the "
+             f"{r0['level']:.0%} upper bound is below -{r0['margin']:g} x span; otherwise \"not shown\".", "",
+             "| task | configuration | base (n) | new (n) | d | lo | d / span | lo / span | verdict |",
+             "|---|---|---:|---:|---:|---:|---:|---:|---|"]
+    for r in rows:
+        lines.append(f"| {task_name(r['task'])} | {r['label']} | {_pm(r['base_mean'], r['base_std'])} ({r['base_n']}) "
+                     f"| {_pm(r['new_mean'], r['new_std'])} ({r['new_n']}) | {_num(r['diff'])} | {_num(r['lo'])} "
+                     f"| {_num(r['diff_norm'])} | {_num(r['lo_norm'])} | {r['verdict']} |")
+    return "\n".join(lines) + "\n"
 
 
 def _pm(m: float, s: float, bold: bool = False, digits: int = 2) -> str:
@@ -567,12 +645,40 @@ def console_summary(run_dir: str | list[str]) -> str:
     return "\n".join(lines)
 
 
+def compare_main(run_dirs: list[str], baseline: list[str], out: str | None, margin: float) -> int:
+    """`--baseline`: comparison.md of `noninferiority_rows(load(baseline), load(run_dirs))`."""
+    if not (0.0 <= margin < 1.0):
+        print(f"error: --margin {margin} is out of range: a share of the task's span in [0, 1)", file=sys.stderr)
+        return 2
+    try:
+        base, new = load(baseline), load(run_dirs)
+    except FileNotFoundError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    rows = noninferiority_rows(base, new, margin=margin)
+    if not rows:
+        print(f"error: no task x configuration is in both {baseline} and {run_dirs}", file=sys.stderr)
+        return 2
+    text = noninferiority_markdown(base, new, rows)
+    path = os.path.join(out or run_dirs[0], "comparison.md")
+    files.atomic_write_text(path, text)
+    print(text + f"wrote: {path}")
+    return 0
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="python -m experiments.report", description=__doc__.split("\n\n")[0])
     ap.add_argument("run_dirs", nargs="+", help="run directories (several: merged, e.g. one preset split by task)")
     ap.add_argument("--out", help="where to write (default: the run directory; for several, "
                                   "<parent of the first>/merged-<preset>)")
+    ap.add_argument("--baseline", nargs="+", metavar="RUN_DIR",
+                    help="compare instead: is the run no worse than these (`noninferiority_rows`)? writes "
+                         "comparison.md (into --out, default the first run directory) and prints it")
+    ap.add_argument("--margin", type=float, default=0.1,
+                    help="non-inferiority margin, a share of each task's random-to-best span (default 0.1)")
     a = ap.parse_args(argv)
+    if a.baseline is not None:
+        return compare_main(a.run_dirs, a.baseline, a.out, a.margin)
     try:
         out = a.out
         if out is None and len(a.run_dirs) > 1:

@@ -183,3 +183,26 @@ def test_fig4_2_pairs_plot_only_for_an_fppo_alpha_grid(tmp_path):
     g["metrics"] = {k: np.concatenate([v, v[:1]]) for k, v in g["metrics"].items()}
     g["nan"] = np.concatenate([np.asarray(g["nan"]), np.asarray(g["nan"])[:1]])
     assert report.plot_alpha_pairs(data, "episode_return", out, "return", "t") == out and os.path.getsize(out) > 0
+
+
+def test_noninferiority_verdicts_and_cli(tmp_path, capsys):
+    """d and the span by hand; a clearly better run is "no worse", a clearly worse one "worse", a
+    noisy tie "not shown"; the CLI writes comparison.md and rejects a bad margin with status 2."""
+    base = fake_run(str(tmp_path / "base"), ["hopper"], {"hopper": [[10, 20, 30], [40, 50, 60]]}, {"hopper": 0.0})
+    better = fake_run(str(tmp_path / "better"), ["hopper"], {"hopper": [[60, 61, 62], [55, 56, 57]]}, {"hopper": 0.0})
+    worse = fake_run(str(tmp_path / "worse"), ["hopper"], {"hopper": [[15, 16, 17], [5, 6, 7]]}, {"hopper": 0.0})
+    rows = {r["label"]: r for r in report.noninferiority_rows(report.load([base]), report.load([better]))}
+    r = rows[MMPO]
+    assert r["span"] == pytest.approx(50.0)  # best base configuration (ENT, 50) - random (0)
+    assert r["diff"] == pytest.approx(41.0) and r["diff_norm"] == pytest.approx(41.0 / 50.0)
+    assert r["lo"] <= r["diff"] <= r["hi"] and r["verdict"] == "no worse"
+    assert rows[ENT]["diff"] == pytest.approx(6.0) and rows[ENT]["verdict"] == "no worse"  # a little ahead
+    rows = {r["label"]: r for r in report.noninferiority_rows(report.load([base]), report.load([worse]))}
+    assert rows[MMPO]["verdict"] == "not shown"  # 10-30 vs 15-17: d = -4 within the base seeds' spread
+    assert rows[ENT]["verdict"] == "worse" and rows[ENT]["hi"] / 50 < -0.1
+    assert report.main([better, "--baseline", base]) == 0
+    text = open(os.path.join(better, "comparison.md")).read()
+    assert "| Hopper-v2 | MMPO (eps=0.015) |" in text and "no worse" in text
+    assert report.main([better, "--baseline", base, "--margin", "1.5"]) == 2
+    assert "--margin 1.5 is out of range" in capsys.readouterr().err
+    assert report.main([better, "--baseline", str(tmp_path / "nope")]) == 2
