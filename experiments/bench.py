@@ -50,6 +50,8 @@ Flags
   CUDA-graph conditionals) before JAX starts, as experiments.sweep does; 0 leaves XLA_FLAGS alone.
 - async_copies (1): 0 adds mmpo_jax.xla_flags.NO_ASYNC_COPIES to XLA_FLAGS before JAX starts (XLA
   then leaves dynamic-(update-)slice copies synchronous; see hlo_loops); children inherit it.
+- opaque_copies (1): 0 sets $MMPO_JAX_OPAQUE_COPIES=0 (mmpo_jax.device_loops off: the training
+  loops' slices and stacked outputs are plain copies again, as before the tenth session); the peer.
 - cholesky (`default`): MJX's dense Cholesky factor / solves, `jax` (jax.scipy.linalg: cuSOLVER /
   cuBLAS batched calls on a GPU) or `unrolled` (mmpo_jax.small_linalg, fused elementwise arithmetic)
   for every task, set for the whole process and its children through $MMPO_JAX_CHOLESKY
@@ -130,7 +132,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from experiments import files
-from mmpo_jax import envs, xla_flags
+from mmpo_jax import device_loops, envs, xla_flags
 
 DEFAULTS = {
     "tasks": "halfcheetah,hopper",
@@ -142,6 +144,7 @@ DEFAULTS = {
     "command_buffers": "1",
     "cholesky": "default",
     "async_copies": "1",
+    "opaque_copies": "1",
     "perturb": "1e-6",
     "procs": "1",
     "disable": "none",
@@ -235,6 +238,7 @@ def environment_info():
         "argv": sys.argv[1:],
         "xla_flags": os.environ.get("XLA_FLAGS", ""),
         "cholesky": os.environ.get(envs.CHOLESKY_ENV_VAR) or "per task (envs.DEFAULT_CHOLESKY)",
+        "opaque_copies": device_loops.enabled(),
     }
 
 
@@ -1991,6 +1995,10 @@ def main(argv=None):
         raise SystemExit(f"bad async_copies={flags['async_copies']!r}; choices: ('0', '1')")
     if flags["async_copies"] == "0":
         xla_flags.disable_async_copies()
+    if flags["opaque_copies"] not in ("0", "1"):
+        raise SystemExit(f"bad opaque_copies={flags['opaque_copies']!r}; choices: ('0', '1')")
+    if flags["opaque_copies"] == "0":
+        os.environ[device_loops.OPT_OUT] = "0"  # read when the training program is traced; children inherit it
     if flags["cholesky"] not in ("default", *envs.CHOLESKY_CHOICES):
         raise SystemExit(f"bad cholesky={flags['cholesky']!r}; choices: {('default', *envs.CHOLESKY_CHOICES)}")
     if flags["cholesky"] != "default":

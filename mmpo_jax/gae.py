@@ -7,11 +7,14 @@ the state an auto-reset put in its place).
 
 from __future__ import annotations
 
+import functools
 from typing import NamedTuple
 
 import chex
 import jax
 import jax.numpy as jnp
+
+from mmpo_jax import device_loops
 
 
 class GAEOutput(NamedTuple):
@@ -19,16 +22,17 @@ class GAEOutput(NamedTuple):
     returns: chex.Array  # [T, N] = advantages + values (the value-regression target R_t)
 
 
-def _gae_step(carry, xs):
-    """One reverse step: A_t = delta_t + gamma lam (1 - done_t) A_{t+1}."""
+def _gae_step(carry, xs, zero=None):
+    """One reverse step: A_t = delta_t + gamma lam (1 - done_t) A_{t+1} (stacked through
+    `device_loops.opaque(zero, .)`: the same value)."""
     gamma_lam = carry[1]
     delta, done = xs
     adv = delta + gamma_lam * (1.0 - done) * carry[0]
-    return (adv, gamma_lam), adv
+    return (adv, gamma_lam), device_loops.opaque(zero, adv)
 
 
 def generalized_advantage_estimation(rewards, values, next_values, terminations, truncations,
-                                     gamma, lam) -> chex.Array:
+                                     gamma, lam, zero=None) -> chex.Array:
     """GAE advantages, [T, N] -> [T, N].
 
     ``delta_t = r_t + gamma (1 - term_t) V(s_{t+1}) - V(s_t)`` and
@@ -41,6 +45,7 @@ def generalized_advantage_estimation(rewards, values, next_values, terminations,
         rewards, values, next_values: float [T, N].
         terminations, truncations: bool or {0, 1} float [T, N].
         gamma, lam: scalars (may be traced).
+        zero: optional `device_loops.runtime_zero(...)` (same result; the scan can stay on the GPU).
     Returns:
         advantages [T, N] (float dtype of ``rewards``).
     """
@@ -53,7 +58,7 @@ def generalized_advantage_estimation(rewards, values, next_values, terminations,
     gamma = jnp.asarray(gamma, dtype)
     deltas = rewards + gamma * (1.0 - term) * next_values - values
     init = (jnp.zeros(rewards.shape[1:], dtype), gamma * jnp.asarray(lam, dtype))
-    _, adv = jax.lax.scan(_gae_step, init, (deltas.astype(dtype), done), reverse=True)
+    _, adv = jax.lax.scan(functools.partial(_gae_step, zero=zero), init, (deltas.astype(dtype), done), reverse=True)
     return adv
 
 

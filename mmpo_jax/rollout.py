@@ -15,6 +15,7 @@ import flax.struct
 import jax
 import jax.numpy as jnp
 
+from mmpo_jax import device_loops
 from mmpo_jax import normalization as norm
 from mmpo_jax.envs import batched_step
 from mmpo_jax.networks import Networks, PolicyParams, gaussian_log_prob, gaussian_sample
@@ -64,11 +65,14 @@ def env_action(action: jax.Array, clip_actions: bool) -> jax.Array:
 
 def collect(env, nets: Networks, policy: PolicyParams, collector: Collector, key: jax.Array,
             gamma: jax.Array, length: int, normalize_obs: bool = True,
-            scale_reward: bool = True, clip_actions: bool = True) -> tuple[Collector, Transition]:
+            scale_reward: bool = True, clip_actions: bool = True,
+            zero: jax.Array | None = None) -> tuple[Collector, Transition]:
     """Run `length` steps of the N environments under `policy`; returns Transition [length, N].
 
     clip_actions: the env gets clip(a, -1, 1) (StaticConfig.action_bounds "clip"), else the raw
     sample ("simulator": the simulator clamps the controls, the control cost sees the raw action).
+    zero: `device_loops.runtime_zero(...)`; each step's Transition then passes through
+    `device_loops.opaque` before the scan stacks it (same values; the loop can stay on the GPU).
     """
 
     env_step = batched_step(env)  # one flat batch of environments under the caller's vmaps
@@ -92,6 +96,6 @@ def collect(env, nets: Networks, policy: PolicyParams, collector: Collector, key
                         episode_return=jnp.where(done, ep_return, 0.0), episode_done=done)
         new = Collector(env=env_state, obs_rms=obs_rms, reward_scaler=scaler,
                         ep_return=jnp.where(done, 0.0, ep_return))
-        return new, tr
+        return new, device_loops.opaque(zero, tr)
 
     return jax.lax.scan(step, collector, jax.random.split(key, length))

@@ -25,7 +25,7 @@ import flax.struct
 import jax
 import jax.numpy as jnp
 
-from mmpo_jax import divergences, envs, rollout
+from mmpo_jax import device_loops, divergences, envs, rollout
 from mmpo_jax.algorithms import base
 from mmpo_jax.algorithms.registry import get_algorithm
 from mmpo_jax.config import Hyperparams, StaticConfig, validate_static
@@ -61,12 +61,14 @@ def _flat(x: jax.Array) -> jax.Array:
     return x.reshape((-1,) + x.shape[2:])
 
 
-def make_batch(nets: Networks, algo: base.AlgoState, traj: rollout.Transition, hp: Hyperparams) -> base.Batch:
-    """GAE advantages (termination and truncation apart) and pi_old's parameters, flattened to [T]."""
+def make_batch(nets: Networks, algo: base.AlgoState, traj: rollout.Transition, hp: Hyperparams,
+               zero: jax.Array | None = None) -> base.Batch:
+    """GAE advantages (termination and truncation apart) and pi_old's parameters, flattened to [T].
+    zero: `device_loops.runtime_zero(...)` for the GAE scan (same values)."""
     values = nets.value(algo.value, traj.obs)
     next_values = nets.value(algo.value, traj.next_obs)
     adv = generalized_advantage_estimation(traj.scaled_reward, values, next_values, traj.terminated,
-                                           traj.truncated, hp.gamma, hp.lam)
+                                           traj.truncated, hp.gamma, hp.lam, zero)
     obs = _flat(traj.obs)
     mean_old, log_std_old = nets.policy(algo.policy, obs)
     return base.Batch(obs=obs, action=_flat(traj.action), log_prob_old=_flat(traj.log_prob),
@@ -107,10 +109,11 @@ def make_trainer(static: StaticConfig, env=None, algorithm: base.Algorithm | Non
 
     def collect(state: TrainState, hp: Hyperparams, key: jax.Array):
         """The first half of an iteration: T steps with pi_old, GAE -> (collector, traj, Batch [T])."""
+        zero = device_loops.runtime_zero(state.iteration)
         collector, traj = rollout.collect(env, nets, state.algo.policy, state.collector, key, hp.gamma,
                                           static.rollout_length, static.normalize_obs, static.scale_reward,
-                                          static.clip_actions)
-        return collector, traj, make_batch(nets, state.algo, traj, hp)
+                                          static.clip_actions, zero)
+        return collector, traj, make_batch(nets, state.algo, traj, hp, zero)
 
     def iteration(state: TrainState, hp: Hyperparams) -> tuple[TrainState, dict]:
         key, k_roll, k_upd = jax.random.split(state.key, 3)
@@ -129,7 +132,8 @@ def make_trainer(static: StaticConfig, env=None, algorithm: base.Algorithm | Non
                    "episode_return": ep_return, "episodes": episodes, "entropy": entropy, "kl": kl,
                    "entropy_change": entropy - divergences.gaussian_entropy(batch.log_std_old),
                    "nan": nan.astype(jnp.float32), **info}
-        metrics = {k: jnp.asarray(v, jnp.float32) for k, v in metrics.items()}
+        metrics = device_loops.opaque(device_loops.runtime_zero(state.iteration),
+                                      {k: jnp.asarray(v, jnp.float32) for k, v in metrics.items()})
         new = TrainState(algo=algo, collector=collector, key=key, iteration=state.iteration + 1, nan=nan)
         return new, metrics
 

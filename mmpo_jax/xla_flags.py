@@ -17,11 +17,12 @@ import os
 LOOP_COMMAND_BUFFERS = "--xla_gpu_enable_command_buffer=+WHILE,+CONDITIONAL"
 ASYNC_COPY_PASSES = ("gpu-copy-async-wrapper", "dynamic-slice-copy-fusion-async-wrapper")
 NO_ASYNC_COPIES = f"--xla_disable_hlo_passes={','.join(ASYNC_COPY_PASSES)}"
-"""Opt-in, not yet measured. XLA (jax 0.11.2) wraps a loop's pure-copy dynamic-(update-)slices, such as
-a scan stacking its outputs or taking a minibatch, in async start/done pairs. Every training loop
-whose body held one ran host-driven on an H100 (one CUDA-graph launch and a condition read-back per
-trip), while the raw env loop, which has none, ran as one graph (`benchmarks/README.md`, ninth
-session). These passes are the two that create such pairs."""
+"""Opt-in. XLA (jax 0.11.2) wraps a loop's pure-copy dynamic-(update-)slices, such as a scan stacking
+its outputs or taking a minibatch, in async start/done pairs, and a loop whose body holds one runs
+host-driven (`mmpo_jax.device_loops`, which removes most of them in the library's own loops). These
+passes are the two that create such pairs. Measured on an H200 (tenth session, MMPO training, batch
+192): on top of device_loops they remove the two async starts left in the minibatch loop, and the
+training rate moves by -2% to +2% (IP +2%): not worth a default."""
 OPT_OUT = "MMPO_JAX_COMMAND_BUFFERS"
 
 

@@ -17,6 +17,7 @@ import jax
 import jax.numpy as jnp
 import optax
 
+from mmpo_jax import device_loops
 from mmpo_jax.networks import PolicyParams
 
 # baselines' Adam epsilon (ppo2, trpo_mpi's value Adam); optax's default is 1e-8.
@@ -72,32 +73,40 @@ def normalize_advantages(adv: jax.Array) -> jax.Array:
 
 
 def minibatch_epochs(body: Callable, carry: Any, data: Any, minibatch_size: int, epochs: int,
-                     key: jax.Array, unroll: int = 1) -> tuple[Any, Any]:
+                     key: jax.Array, unroll: int = 1, zero: jax.Array | None = None) -> tuple[Any, Any]:
     """Scan `body(carry, minibatch) -> (carry, info)` over `epochs` shuffled passes of K-sized minibatches.
 
     data: a pytree of arrays with a shared leading axis [B]; each epoch gathers it once in a fresh
     random order and the scan slices K consecutive rows per step (one gather per epoch rather than
     per minibatch: fewer kernels per step on a GPU, the same minibatches in the same order).
     unroll: minibatch steps per scan iteration (`StaticConfig.learner_unroll`; same arithmetic).
+    zero: `device_loops.runtime_zero(...)`; each minibatch and each step's info then pass through
+    `device_loops.opaque` (same values; the loops can stay on the GPU).
     Returns the final carry and info stacked to [epochs, B // K].
     """
     batch_size = jax.tree.leaves(data)[0].shape[0]
     n_mb = batch_size // minibatch_size
 
+    def step(c: Any, mb: Any) -> tuple[Any, Any]:
+        c, info = body(c, device_loops.opaque(zero, mb))
+        return c, device_loops.opaque(zero, info)
+
     def epoch(c: Any, k: jax.Array) -> tuple[Any, Any]:
         perm = jax.random.permutation(k, batch_size)
         shuffled = jax.tree.map(lambda x: x[perm].reshape((n_mb, minibatch_size) + x.shape[1:]), data)
-        return jax.lax.scan(body, c, shuffled, unroll=min(unroll, n_mb))
+        c, info = jax.lax.scan(step, c, shuffled, unroll=min(unroll, n_mb))
+        return c, device_loops.opaque(zero, info)
 
     return jax.lax.scan(epoch, carry, jax.random.split(key, epochs))
 
 
-def batch_epochs(body: Callable, carry: Any, batch: Batch, static, key: jax.Array) -> tuple[Any, Any]:
+def batch_epochs(body: Callable, carry: Any, batch: Batch, static, key: jax.Array,
+                 zero: jax.Array | None = None) -> tuple[Any, Any]:
     """`minibatch_epochs` over a Batch with `static`'s minibatch size, epochs and unroll: `body(carry,
     mb: Batch)` gets K rows of every field and the shared log_std_old (which is not shuffled)."""
     body_mb = lambda c, mb: body(c, mb._replace(log_std_old=batch.log_std_old))  # noqa: E731
     return minibatch_epochs(body_mb, carry, batch._replace(log_std_old=None), static.minibatch_size, static.epochs,
-                            key, static.learner_unroll)
+                            key, static.learner_unroll, zero)
 
 
 def minibatch_update(minibatch: Callable, static) -> Callable:
@@ -105,8 +114,8 @@ def minibatch_update(minibatch: Callable, static) -> Callable:
     over `static.epochs` shuffled passes of `static.minibatch_size`; info averaged over all minibatches."""
 
     def update(state: AlgoState, batch: Batch, hp, key: jax.Array, progress: jax.Array):
-        del progress
-        state, info = batch_epochs(lambda s, mb: minibatch(s, mb, hp), state, batch, static, key)
+        state, info = batch_epochs(lambda s, mb: minibatch(s, mb, hp), state, batch, static, key,
+                                   device_loops.runtime_zero(progress))
         return state, jax.tree.map(jnp.mean, info)
 
     return update

@@ -19,7 +19,7 @@ import jax
 import jax.numpy as jnp
 import optax
 
-from mmpo_jax import divergences, losses
+from mmpo_jax import device_loops, divergences, losses
 from mmpo_jax.algorithms import base
 from mmpo_jax.networks import Networks, gaussian_log_prob
 
@@ -81,7 +81,8 @@ def make(static, nets: Networks, adaptive_kl: bool = False) -> base.Algorithm:
     def update(state: base.AlgoState, batch: base.Batch, hp, key, progress):
         frac = 1.0 - progress if static.anneal else 1.0
         lr, clip = hp.lr * frac, hp.clip * frac
-        state, info = base.batch_epochs(lambda s, mb: minibatch(s, mb, hp, lr, clip), state, batch, static, key)
+        state, info = base.batch_epochs(lambda s, mb: minibatch(s, mb, hp, lr, clip), state, batch, static, key,
+                                        device_loops.runtime_zero(progress))
         info = jax.tree.map(jnp.mean, info)
         if adaptive_kl:
             mean, log_std = nets.policy(state.policy, batch.obs)

@@ -16,7 +16,7 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
-from mmpo_jax import divergences, losses
+from mmpo_jax import device_loops, divergences, losses
 from mmpo_jax import trpo as tr
 from mmpo_jax.algorithms import base
 from mmpo_jax.networks import Networks, gaussian_log_prob
@@ -55,7 +55,7 @@ def make(static, nets: Networks) -> base.Algorithm:
         return tr.trust_region_update(surrogate, divergence, policy, hp.delta, damping=hp.damping,
                                       cg_iters=static.cg_iters, ls_steps=static.ls_steps)
 
-    def value_step(state: base.AlgoState, batch: base.Batch, hp, key):
+    def value_step(state: base.AlgoState, batch: base.Batch, hp, key, zero):
         def body(carry, mb):
             value, opt_v = carry
             obs, returns = mb
@@ -66,13 +66,12 @@ def make(static, nets: Networks) -> base.Algorithm:
 
         (value, opt_v), l_v = base.minibatch_epochs(body, (state.value, state.opt.value), (batch.obs, batch.returns),
                                                     static.value_minibatch, static.value_epochs, key,
-                                                    static.learner_unroll)
+                                                    static.learner_unroll, zero)
         return value, opt_v, jnp.mean(l_v)
 
     def update(state: base.AlgoState, batch: base.Batch, hp, key, progress):
-        del progress
         policy, info = policy_step(state.policy, batch, hp)
-        value, opt_v, l_v = value_step(state, batch, hp, key)
+        value, opt_v, l_v = value_step(state, batch, hp, key, device_loops.runtime_zero(progress))
         new = state.replace(policy=policy, value=value, opt=TRPOOpt(opt_v))
         return new, {"step_accepted": info.accepted.astype(jnp.float32), "step_fraction": info.step_fraction,
                      "surrogate_improvement": info.improvement, "divergence": info.divergence,
