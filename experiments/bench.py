@@ -716,7 +716,7 @@ def throughput_markdown(doc):
                        f"{r.get('batch', '')} | {_f(r.get('raw_sps'), ',.0f')} | {_f(r.get('train_sps'), ',.0f')} | "
                        f"{_f(r.get('ratio'), '.2f')} | {_f(r.get('step_latency_ms'), '.2f')} | "
                        f"{_f(r.get('compile_s'), '.1f')} | {_f(r.get('raw_compile_s'), '.1f')} | "
-                       f"{(r.get('error') or '')[:80]} |")
+                       f"{(r.get('error') or _loops_note(r.get('train_loops')))[:80]} |")
         split = {t: r for t, r in tr.items() if "split_update_s" in r}
         if split:
             out += ["", "### an iteration's halves, timed apart (split=1)", "",
@@ -1122,6 +1122,13 @@ def hlo_kernel_count(compiled) -> dict[str, int]:
             "async_starts": len(_ASYNC.findall(text)),
             "step_fusions": len(_FUSION.findall(step)) if step is not None else -1,
             "step_custom_calls": len(_CUSTOM.findall(step)) if step is not None else -1}
+
+
+def _loops_note(loops) -> str:
+    """The train table's note on `hlo_loops` rows: which loops hold async copies (host-driven on a GPU
+    with loop command buffers, see `mmpo_jax.device_loops`); '' when none do or nothing was recorded."""
+    held = [f"{lp['trips'] if lp['trips'] is not None else '?'} trips" for lp in loops or () if lp["async_starts"]]
+    return f"async copies in the loops of {', '.join(held)}" if held else ""
 
 
 def hlo_loops(compiled) -> list[dict]:

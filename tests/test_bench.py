@@ -335,3 +335,12 @@ def test_cholesky_mode_compares_the_two_factorisations_against_a_perturbation(tm
     assert nudged["perturb"] == 1e-6 and nudged["max_abs_dq"] > 0.0 and not nudged["bit_identical"]
     md = open(os.path.join(tmp_path, path[:-5] + ".md")).read()
     assert "| inverted_pendulum | unrolled | same |" in md and "| +1e-06 |" in md
+
+
+def test_loops_note_names_the_loops_that_hold_async_copies():
+    """The train table's note: loops with async starts by trip count (host-driven on a GPU); none -> ''."""
+    loops = [{"trips": 32, "fusions": 57, "async_starts": 2, "nested_loops": 0},
+             {"trips": 128, "fusions": 63, "async_starts": 0, "nested_loops": 1},
+             {"trips": None, "fusions": 9, "async_starts": 1, "nested_loops": 0}]
+    assert bench._loops_note(loops) == "async copies in the loops of 32 trips, ? trips"
+    assert bench._loops_note(loops[1:2]) == "" and bench._loops_note(None) == ""
