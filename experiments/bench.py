@@ -43,6 +43,10 @@ Flags
   matter most first; order=task_outer loops tasks outermost.
 - steps (default 100), repeats (default 3), seed (0).
 - perturb (cholesky mode; 1e-6): the action change of its yardstick row.
+- raw_actions (uniform): the raw runner's random actions (raw, train and the split): `uniform` in
+  [-1, 1] (issue 6's definition) or `normal`, clip(N(0, 1), -1, 1), the initial policy's actions
+  (mean ~0, std 1, StaticConfig.action_bounds "clip"): whether the solver's work per step, and so
+  a raw step's time, depends on the action distribution.
 - ls_iterations (default 8, the library's envs.DEFAULT_LS_ITERATIONS), solver_iterations (default:
   brax's): comma lists; `brax` (or `default`) = brax's unchanged setting (e.g. `ls_iterations=brax,8`).
   Every combination is measured.
@@ -146,6 +150,7 @@ DEFAULTS = {
     "async_copies": "1",
     "opaque_copies": "1",
     "perturb": "1e-6",
+    "raw_actions": "uniform",
     "procs": "1",
     "disable": "none",
     "mps": "0",
@@ -239,6 +244,7 @@ def environment_info():
         "xla_flags": os.environ.get("XLA_FLAGS", ""),
         "cholesky": os.environ.get(envs.CHOLESKY_ENV_VAR) or "per task (envs.DEFAULT_CHOLESKY)",
         "opaque_copies": device_loops.enabled(),
+        "raw_actions": _RAW_ACTIONS[0],
     }
 
 
@@ -277,13 +283,23 @@ def _opt(env):
     return None
 
 
+RAW_ACTIONS = ("uniform", "normal")
+_RAW_ACTIONS = ["uniform"]  # main() sets it from the raw_actions flag before anything is traced
+
+
+def random_actions(key, shape, kind: str = "uniform"):
+    """[batch, action_size] random actions: uniform in [-1, 1], or clip(N(0, 1), -1, 1) ("normal")."""
+    if kind == "normal":
+        return jnp.clip(jax.random.normal(key, shape), -1.0, 1.0)
+    return jax.random.uniform(key, shape, minval=-1.0, maxval=1.0)
+
+
 def make_raw_runner(env, batch, steps):
     """jit((state, key) -> (state, reward sum)): scan `steps` vmapped steps with random actions."""
     step = jax.vmap(env.step)
 
     def body(state, key):
-        a = jax.random.uniform(key, (batch, env.action_size), minval=-1.0, maxval=1.0)
-        state, res = step(state, a)
+        state, res = step(state, random_actions(key, (batch, env.action_size), _RAW_ACTIONS[0]))
         return state, res.reward
 
     def run(state, key):
@@ -1290,8 +1306,7 @@ def prepare_inner_raw(env, batch, steps, seed=0):
 
     def run(state, key):
         def body(s, k):
-            a = jax.random.uniform(k, (batch, env.action_size), minval=-1.0, maxval=1.0)
-            s = step(s, a)
+            s = step(s, random_actions(k, (batch, env.action_size), _RAW_ACTIONS[0]))
             return s, s.reward
         state, rewards = jax.lax.scan(body, state, jax.random.split(key, steps))
         return state, jnp.sum(rewards)
@@ -2002,6 +2017,9 @@ def main(argv=None):
         raise SystemExit(f"bad async_copies={flags['async_copies']!r}; choices: ('0', '1')")
     if flags["async_copies"] == "0":
         xla_flags.disable_async_copies()
+    if flags["raw_actions"] not in RAW_ACTIONS:
+        raise SystemExit(f"bad raw_actions={flags['raw_actions']!r}; choices: {RAW_ACTIONS}")
+    _RAW_ACTIONS[0] = flags["raw_actions"]
     if flags["opaque_copies"] not in ("0", "1"):
         raise SystemExit(f"bad opaque_copies={flags['opaque_copies']!r}; choices: ('0', '1')")
     if flags["opaque_copies"] == "0":

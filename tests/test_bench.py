@@ -344,3 +344,12 @@ def test_loops_note_names_the_loops_that_hold_async_copies():
              {"trips": None, "fusions": 9, "async_starts": 1, "nested_loops": 0}]
     assert bench._loops_note(loops) == "async copies in the loops of 32 trips, ? trips"
     assert bench._loops_note(loops[1:2]) == "" and bench._loops_note(None) == ""
+
+
+def test_random_actions_uniform_and_clipped_normal():
+    """raw_actions: uniform fills [-1, 1] evenly; normal is clip(N(0, 1)): about 31.7% on the bounds."""
+    key = jax.random.PRNGKey(0)
+    u = np.asarray(bench.random_actions(key, (20000, 3), "uniform"))
+    n = np.asarray(bench.random_actions(key, (20000, 3), "normal"))
+    assert u.min() >= -1.0 and u.max() <= 1.0 and abs(np.mean(np.abs(u)) - 0.5) < 0.01
+    assert n.min() == -1.0 and n.max() == 1.0 and abs(np.mean(np.abs(n) == 1.0) - 0.317) < 0.01
