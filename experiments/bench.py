@@ -202,8 +202,15 @@ DEFAULTS = {
 MODES = ("raw", "solver", "cholesky", "train", "brax_ppo", "ours_ppo", "table3_4")
 
 
+RAW_ACTIONS = ("uniform", "normal")
+FLAG_CHOICES = {"async_copies": ("0", "1"), "opaque_copies": ("0", "1"), "raw_actions": RAW_ACTIONS,
+                "cholesky": ("default", *envs.CHOLESKY_CHOICES)}
+"""Flags with a fixed set of values; `parse_flags` rejects any other, naming the choices."""
+
+
 def parse_flags(argv):
-    """['raw', 'k=v', ...] -> (mode, dict of str); unknown keys are an error."""
+    """['raw', 'k=v', ...] -> (mode, dict of str); unknown keys and values outside FLAG_CHOICES are
+    an error."""
     if not argv or "=" in argv[0]:
         raise SystemExit(__doc__)
     mode, flags = argv[0], dict(DEFAULTS)
@@ -212,6 +219,9 @@ def parse_flags(argv):
         if not sep or key not in DEFAULTS:
             raise SystemExit(f"bad flag {word!r}; known: {sorted(DEFAULTS)}")
         flags[key] = value
+    for key, choices in FLAG_CHOICES.items():
+        if flags[key] not in choices:
+            raise SystemExit(f"bad {key}={flags[key]!r}; choices: {choices}")
     return mode, flags
 
 
@@ -244,7 +254,7 @@ def environment_info():
         "xla_flags": os.environ.get("XLA_FLAGS", ""),
         "cholesky": os.environ.get(envs.CHOLESKY_ENV_VAR) or "per task (envs.DEFAULT_CHOLESKY)",
         "opaque_copies": device_loops.enabled(),
-        "raw_actions": _RAW_ACTIONS[0],
+        "raw_actions": _RAW_ACTIONS,
     }
 
 
@@ -283,8 +293,7 @@ def _opt(env):
     return None
 
 
-RAW_ACTIONS = ("uniform", "normal")
-_RAW_ACTIONS = ["uniform"]  # main() sets it from the raw_actions flag before anything is traced
+_RAW_ACTIONS = "uniform"  # main() sets it from the raw_actions flag before anything is traced
 
 
 def random_actions(key, shape, kind: str = "uniform"):
@@ -299,7 +308,7 @@ def make_raw_runner(env, batch, steps):
     step = jax.vmap(env.step)
 
     def body(state, key):
-        state, res = step(state, random_actions(key, (batch, env.action_size), _RAW_ACTIONS[0]))
+        state, res = step(state, random_actions(key, (batch, env.action_size), _RAW_ACTIONS))
         return state, res.reward
 
     def run(state, key):
@@ -1306,7 +1315,7 @@ def prepare_inner_raw(env, batch, steps, seed=0):
 
     def run(state, key):
         def body(s, k):
-            s = step(s, random_actions(k, (batch, env.action_size), _RAW_ACTIONS[0]))
+            s = step(s, random_actions(k, (batch, env.action_size), _RAW_ACTIONS))
             return s, s.reward
         state, rewards = jax.lax.scan(body, state, jax.random.split(key, steps))
         return state, jnp.sum(rewards)
@@ -2008,24 +2017,16 @@ def _table3_4_total(flags, done, planned, conc, total_steps, wall, mps_on, root)
 
 
 def main(argv=None):
-    global _TURN
+    global _TURN, _RAW_ACTIONS
     words = list(sys.argv[1:] if argv is None else argv)
     mode, flags = parse_flags(words)
     if flags["command_buffers"] == "1":  # before the backend starts; subprocesses inherit it
         xla_flags.enable_loop_command_buffers()
-    if flags["async_copies"] not in ("0", "1"):
-        raise SystemExit(f"bad async_copies={flags['async_copies']!r}; choices: ('0', '1')")
     if flags["async_copies"] == "0":
         xla_flags.disable_async_copies()
-    if flags["raw_actions"] not in RAW_ACTIONS:
-        raise SystemExit(f"bad raw_actions={flags['raw_actions']!r}; choices: {RAW_ACTIONS}")
-    _RAW_ACTIONS[0] = flags["raw_actions"]
-    if flags["opaque_copies"] not in ("0", "1"):
-        raise SystemExit(f"bad opaque_copies={flags['opaque_copies']!r}; choices: ('0', '1')")
+    _RAW_ACTIONS = flags["raw_actions"]
     if flags["opaque_copies"] == "0":
         os.environ[device_loops.OPT_OUT] = "0"  # read when the training program is traced; children inherit it
-    if flags["cholesky"] not in ("default", *envs.CHOLESKY_CHOICES):
-        raise SystemExit(f"bad cholesky={flags['cholesky']!r}; choices: {('default', *envs.CHOLESKY_CHOICES)}")
     if flags["cholesky"] != "default":
         os.environ[envs.CHOLESKY_ENV_VAR] = flags["cholesky"]  # every envs.make here and in the children
     procs = int(flags["procs"])

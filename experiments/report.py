@@ -115,6 +115,12 @@ def _stats(x: np.ndarray, ok: np.ndarray) -> tuple[float, float, int]:
     return float(np.mean(v)), float(np.std(v)), int(v.size)
 
 
+def label_seeds(data, task: str) -> dict[str, np.ndarray]:
+    """{configuration label: sampled-action scores of its finite seeds} on one task."""
+    return {label: _finite_seeds(g["sampled"][c], ~np.asarray(g["nan"][c], bool))
+            for g in data["groups"] if g["task"] == task for c, label in enumerate(g["labels"])}
+
+
 def task_name(task: str) -> str:
     return THESIS_IDS.get(task, task)
 
@@ -186,12 +192,7 @@ def bootstrap_normalized(data, resamples: int = 2000, seed: int = 0, level: floa
     totals, counts = np.zeros((resamples, len(labels))), np.zeros(len(labels))
     for task in data["tasks"]:
         rnd = data["random"][task]["mean"]
-        seeds = {}
-        for g in (g for g in data["groups"] if g["task"] == task):
-            for c, label in enumerate(g["labels"]):
-                x = _finite_seeds(g["sampled"][c], ~np.asarray(g["nan"][c], bool))
-                if x.size:
-                    seeds[labels.index(label)] = x
+        seeds = {labels.index(label): x for label, x in label_seeds(data, task).items() if x.size}
         if not seeds:
             continue
         means = np.full((resamples, len(labels)), np.nan)
@@ -231,21 +232,15 @@ def noninferiority_rows(base, new, margin: float = 0.1, level: float = 0.95, res
         if math.isfinite(r["sampled_mean"]):
             best[r["task"]] = max(best.get(r["task"], -math.inf), r["sampled_mean"])
 
-    def seeds_of(data, task, label):
-        for g in data["groups"]:
-            if g["task"] == task and label in g["labels"]:
-                c = g["labels"].index(label)
-                return _finite_seeds(g["sampled"][c], ~np.asarray(g["nan"][c], bool))
-        return None
-
     out = []
     for task in base["tasks"]:
         if task not in new["tasks"]:
             continue
+        seeds_b, seeds_n = label_seeds(base, task), label_seeds(new, task)
         for label in labels_in_order(base):
-            xb, xn = seeds_of(base, task, label), seeds_of(new, task, label)
-            if xb is None or xn is None:
+            if label not in seeds_b or label not in seeds_n:
                 continue
+            xb, xn = seeds_b[label], seeds_n[label]
             span = best.get(task, math.nan) - base["random"][task]["mean"]
             row = {"task": task, "label": label, "base_n": int(xb.size), "new_n": int(xn.size),
                    "base_mean": float(xb.mean()) if xb.size else math.nan,
