@@ -77,14 +77,16 @@ def merge(runs: list[dict[str, Any]]) -> dict[str, Any]:
     out = {"dirs": [], "preset": runs[0]["preset"], "reference": runs[0]["reference"], "tasks": [],
            "random": {}, "groups": [], "device": ", ".join(dict.fromkeys(r["device"] for r in runs)),
            "command": "; ".join(r["command"] for r in runs)}
-    seen = set()
+    kept: dict[tuple[str, str], str] = {}  # (task, group) -> the run directory whose group is kept
     for r in runs:
         out["dirs"] += r["dirs"]
         for g in r["groups"]:
-            if (g["task"], g["group"]) in seen:
-                warnings.warn(f"{g['task']}/{g['group']} appears in several runs; keeping {out['groups'][0]['run_dir']}'s")
+            key = (g["task"], g["group"])
+            if key in kept:
+                warnings.warn(f"{g['task']}/{g['group']} appears in several runs; keeping {kept[key]}'s, "
+                              f"not {g['run_dir']}'s")
                 continue
-            seen.add((g["task"], g["group"]))
+            kept[key] = g["run_dir"]
             out["groups"].append(g)
         for t in r["tasks"]:
             if t not in out["tasks"]:

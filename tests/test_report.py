@@ -116,6 +116,17 @@ def test_write_report_and_merge(tmp_path):
             assert json.load(f) == json.load(g)
 
 
+def test_merge_keeps_the_first_run_of_a_task_and_names_it(tmp_path):
+    a = fake_run(str(tmp_path / "a"), ["reacher"], SAMPLED, RANDOM)
+    b = fake_run(str(tmp_path / "b"), ["hopper"], SAMPLED, RANDOM)
+    c = fake_run(str(tmp_path / "c"), ["hopper"], {"hopper": [[1, 2, 3], [4, 5, 6]]}, RANDOM)
+    with pytest.warns(UserWarning, match=r"hopper/.* keeping .*/b's, not .*/c's"):
+        merged = report.merge([report.load_run(d) for d in (a, b, c)])
+    hopper = [g for g in merged["groups"] if g["task"] == "hopper"]
+    assert len(hopper) == 1 and hopper[0]["run_dir"] == b
+    assert list(hopper[0]["sampled"][0]) == list(SAMPLED["hopper"][0])
+
+
 def test_curve_carries_returns_forward_and_drops_nan_seeds(tmp_path):
     d = fake_run(str(tmp_path / "r"), ["hopper"], SAMPLED, RANDOM, nan={"hopper": [[True, False, False], [False] * 3]})
     g = report.load([d])["groups"][0]
