@@ -2,7 +2,9 @@
 
     python -m experiments.report RUN_DIR                 # regenerate RUN_DIR's summary and plots
     python -m experiments.report RUN_A RUN_B --out DIR   # merge runs of one preset (split by task)
-    python -m experiments.report NEW --baseline BASE     # is NEW no worse than BASE? (comparison.md)
+                                                         # or pool their seeds (same experiment, disjoint seeds)
+    python -m experiments.report NEW --baseline BASE     # is NEW no worse than BASE? (comparison.md; either side
+                                                         # may list several run directories, pooled the same way)
 
 Reads `config.json`, `results.json` and `metrics.npz` (experiments/runner.py writes them) and writes
 `summary.md`, `summary.csv`, `normalized.csv` (grids: Table 3.3-style score) and `plots/returns.png`,
@@ -63,31 +65,64 @@ def load_run(run_dir: str) -> dict[str, Any]:
         g["metrics"] = {k.split("/", 2)[2]: v for k, v in metrics.items()
                         if k.startswith(f"{g['task']}/{g['group']}/")}
         g["run_dir"] = run_dir
+        g["static"] = next((c.get("static", {}) for c in cfg.get("groups", []) if c.get("name") == g["group"]), {})
         groups.append(g)
     return {"dirs": [run_dir], "preset": cfg.get("preset"), "reference": cfg.get("reference", {}),
             "tasks": list(res["tasks"]), "random": res["random"], "groups": groups,
             "device": res.get("device", "?"), "command": cfg.get("command", "")}
 
 
+_SEED_AXIS_FIELDS = ("sampled", "mean_action", "nan", "nan_iteration")  # [C, S] arrays
+
+
+def pool_seeds(kept: dict[str, Any], g: dict[str, Any]) -> dict[str, Any] | None:
+    """One task/group run twice with disjoint seeds -> one group over both seed sets, or None when the
+    two are not the same experiment (other configurations, static settings such as num_envs or
+    total_steps, or metric lengths) or share a seed.
+
+    Every [C, S, ...] array is joined along the seed axis (1), seeds in order kept + g; the timing
+    adds both runs' compile, training and env steps; `run_dir` names both."""
+    same = (kept["labels"] == g["labels"] and kept["points"] == g["points"] and kept["algo"] == g["algo"]
+            and kept.get("static") == g.get("static") and set(kept["metrics"]) == set(g["metrics"])
+            and all(np.shape(kept["metrics"][k])[2:] == np.shape(g["metrics"][k])[2:] for k in kept["metrics"]))
+    if not same or set(kept["seeds"]) & set(g["seeds"]):
+        return None
+    out = dict(kept, seeds=list(kept["seeds"]) + list(g["seeds"]), run_dir=f"{kept['run_dir']} + {g['run_dir']}")
+    for k in _SEED_AXIS_FIELDS:
+        out[k] = np.concatenate([kept[k], g[k]], axis=1)
+    out["metrics"] = {k: np.concatenate([kept["metrics"][k], g["metrics"][k]], axis=1) for k in kept["metrics"]}
+    out["timing"] = {k: kept["timing"].get(k, 0) + g["timing"].get(k, 0)
+                     for k in ("compile_s", "run_s", "env_steps", "eval_s") if k in kept["timing"]}
+    return out
+
+
 def merge(runs: list[dict[str, Any]]) -> dict[str, Any]:
-    """Several runs of one preset (split by task) -> one. The first run wins a task seen twice."""
+    """Several runs of one preset (split by task, or more seeds of the same tasks) -> one.
+
+    A task/group seen in several runs is pooled over its seeds when the runs are the same experiment
+    with disjoint seeds (`pool_seeds`); otherwise the first run's group is kept, with a warning."""
     presets = {r["preset"] for r in runs}
     if len(presets) > 1:
         warnings.warn(f"merging runs of different presets {sorted(map(str, presets))}")
     out = {"dirs": [], "preset": runs[0]["preset"], "reference": runs[0]["reference"], "tasks": [],
            "random": {}, "groups": [], "device": ", ".join(dict.fromkeys(r["device"] for r in runs)),
            "command": "; ".join(r["command"] for r in runs)}
-    kept: dict[tuple[str, str], str] = {}  # (task, group) -> the run directory whose group is kept
+    kept: dict[tuple[str, str], int] = {}  # (task, group) -> its index in out["groups"]
     for r in runs:
         out["dirs"] += r["dirs"]
         for g in r["groups"]:
             key = (g["task"], g["group"])
-            if key in kept:
-                warnings.warn(f"{g['task']}/{g['group']} appears in several runs; keeping {kept[key]}'s, "
-                              f"not {g['run_dir']}'s")
+            if key not in kept:
+                kept[key] = len(out["groups"])
+                out["groups"].append(g)
                 continue
-            kept[key] = g["run_dir"]
-            out["groups"].append(g)
+            first = out["groups"][kept[key]]
+            pooled = pool_seeds(first, g)
+            if pooled is None:
+                warnings.warn(f"{g['task']}/{g['group']} appears in several runs that are not the same "
+                              f"experiment with disjoint seeds; keeping {first['run_dir']}'s, not {g['run_dir']}'s")
+            else:
+                out["groups"][kept[key]] = pooled
         for t in r["tasks"]:
             if t not in out["tasks"]:
                 out["tasks"].append(t)

@@ -15,13 +15,14 @@ MMPO = "MMPO (eps=0.015)"
 ENT = "MMPO+Ent (eps=0.02, beta=-0.003)"
 
 
-def fake_run(path, tasks, sampled, random, nan=None, iters=5):
+def fake_run(path, tasks, sampled, random, nan=None, iters=5, seeds=(0, 1, 2), static=None):
     """A run directory of preset table3.4 with given final scores sampled[task] = [C=2, S=3]."""
+    seeds, static = list(seeds), dict(static or {})
     os.makedirs(path, exist_ok=True)
     points = [{"eps": 0.015, "beta": None}, {"eps": 0.02, "beta": -0.003}]
     cfg = {"version": 1, "command": f"python -m experiments.sweep preset=table3.4 env={','.join(tasks)}",
-           "preset": "table3.4", "tasks": tasks, "seeds": [0, 1, 2],
-           "groups": [{"name": "mmpo", "algo": "mmpo", "static": {}, "points": points, "labels": [MMPO, ENT]}],
+           "preset": "table3.4", "tasks": tasks, "seeds": seeds,
+           "groups": [{"name": "mmpo", "algo": "mmpo", "static": static, "points": points, "labels": [MMPO, ENT]}],
            "reference": presets.PRESETS["table3.4"].reference}
     atomic_write_json(os.path.join(path, "config.json"), cfg)
     groups, metrics = [], {}
@@ -30,7 +31,7 @@ def fake_run(path, tasks, sampled, random, nan=None, iters=5):
         s = np.asarray(sampled[t], float)
         bad = np.zeros((2, 3), bool) if nan is None or t not in nan else np.asarray(nan[t])
         groups.append({"task": t, "group": "mmpo", "algo": "mmpo", "labels": [MMPO, ENT], "points": points,
-                       "seeds": [0, 1, 2], "sampled": s.tolist(), "mean_action": (s + 1).tolist(),
+                       "seeds": seeds, "sampled": s.tolist(), "mean_action": (s + 1).tolist(),
                        "nan": bad.tolist(), "nan_iteration": np.where(bad, 3, -1).tolist(),
                        "timing": {"compile_s": 1.0, "run_s": 2.0, "env_steps": 6000.0, "eval_s": 0.1}})
         steps = np.broadcast_to(np.arange(1, iters + 1) * 1000.0, (2, 3, iters))
@@ -43,7 +44,7 @@ def fake_run(path, tasks, sampled, random, nan=None, iters=5):
             metrics[f"{t}/mmpo/{k}"] = np.asarray(v, np.float32)
     atomic_savez(os.path.join(path, "metrics.npz"), metrics)
     atomic_write_json(os.path.join(path, "results.json"), {
-        "preset": "table3.4", "tasks": tasks, "seeds": [0, 1, 2], "groups": groups, "device": "cpu",
+        "preset": "table3.4", "tasks": tasks, "seeds": seeds, "groups": groups, "device": "cpu",
         "random": {t: {"mean": random[t], "per_seed": [random[t]] * 3, "episodes": 20} for t in tasks}})
     return path
 
@@ -120,11 +121,31 @@ def test_merge_keeps_the_first_run_of_a_task_and_names_it(tmp_path):
     a = fake_run(str(tmp_path / "a"), ["reacher"], SAMPLED, RANDOM)
     b = fake_run(str(tmp_path / "b"), ["hopper"], SAMPLED, RANDOM)
     c = fake_run(str(tmp_path / "c"), ["hopper"], {"hopper": [[1, 2, 3], [4, 5, 6]]}, RANDOM)
-    with pytest.warns(UserWarning, match=r"hopper/.* keeping .*/b's, not .*/c's"):
+    with pytest.warns(UserWarning, match=r"hopper/.* not the same experiment .* keeping .*/b's, not .*/c's"):
         merged = report.merge([report.load_run(d) for d in (a, b, c)])
     hopper = [g for g in merged["groups"] if g["task"] == "hopper"]
     assert len(hopper) == 1 and hopper[0]["run_dir"] == b
     assert list(hopper[0]["sampled"][0]) == list(SAMPLED["hopper"][0])
+
+
+def test_merge_pools_more_seeds_of_the_same_experiment(tmp_path):
+    a = fake_run(str(tmp_path / "a"), ["hopper"], SAMPLED, RANDOM, static={"num_envs": 16})
+    more = {"hopper": [[11, 21, 31], [41, 51, 61]]}
+    b = fake_run(str(tmp_path / "b"), ["hopper"], more, RANDOM, seeds=(3, 4, 5), static={"num_envs": 16})
+    g = report.load([a, b])["groups"]
+    assert len(g) == 1 and g[0]["seeds"] == [0, 1, 2, 3, 4, 5]
+    assert g[0]["sampled"].tolist() == [SAMPLED["hopper"][0] + more["hopper"][0], SAMPLED["hopper"][1] + more["hopper"][1]]
+    assert g[0]["nan"].shape == (2, 6) and g[0]["metrics"]["episode_return"].shape == (2, 6, 5)
+    assert g[0]["timing"]["run_s"] == pytest.approx(4.0) and " + " in g[0]["run_dir"]
+    assert report.label_seeds(report.load([a, b]), "hopper")[MMPO].tolist() == [10, 20, 30, 11, 21, 31]
+    # a comparison pools each side: 6 seeds against 3
+    rows = report.noninferiority_rows(report.load([a]), report.load([a, b]))
+    assert {r["new_n"] for r in rows} == {6} and {r["base_n"] for r in rows} == {3}
+    # other envs per run is another experiment: kept apart, with a warning, not pooled
+    c = fake_run(str(tmp_path / "c"), ["hopper"], more, RANDOM, seeds=(3, 4, 5), static={"num_envs": 64})
+    with pytest.warns(UserWarning, match="not the same experiment"):
+        g = report.load([a, c])["groups"]
+    assert g[0]["seeds"] == [0, 1, 2] and g[0]["sampled"].tolist() == SAMPLED["hopper"]
 
 
 def test_curve_carries_returns_forward_and_drops_nan_seeds(tmp_path):
