@@ -34,6 +34,7 @@ import numpy as np
 
 from experiments import files
 from experiments.presets import THESIS_IDS, THESIS_TASKS
+from mmpo_jax import config
 
 PLOTS = (  # metric, file, y label, title
     ("episode_return", "returns.png", "episode return (raw reward sum)", "Average return during training"),
@@ -75,15 +76,25 @@ def load_run(run_dir: str) -> dict[str, Any]:
 _SEED_AXIS_FIELDS = ("sampled", "mean_action", "nan", "nan_iteration")  # [C, S] arrays
 
 
+def effective_static(g: dict[str, Any]) -> dict[str, Any]:
+    """The group's whole static configuration, defaults filled in, so that `num_envs=16` written out and
+    left at its default compare equal; the recorded dict itself where it does not validate (a run
+    directory from another version of the library)."""
+    try:
+        return config.default_static(g["algo"], g["task"], **g.get("static", {})).to_dict()
+    except (config.ConfigError, TypeError):
+        return dict(g.get("static", {}))
+
+
 def pool_seeds(kept: dict[str, Any], g: dict[str, Any]) -> dict[str, Any] | None:
     """One task/group run twice with disjoint seeds -> one group over both seed sets, or None when the
     two are not the same experiment (other configurations, static settings such as num_envs or
-    total_steps, or metric lengths) or share a seed.
+    total_steps with defaults filled in, or metric lengths) or share a seed.
 
     Every [C, S, ...] array is joined along the seed axis (1), seeds in order kept + g; the timing
     adds both runs' compile, training and env steps; `run_dir` names both."""
     same = (kept["labels"] == g["labels"] and kept["points"] == g["points"] and kept["algo"] == g["algo"]
-            and kept.get("static") == g.get("static") and set(kept["metrics"]) == set(g["metrics"])
+            and effective_static(kept) == effective_static(g) and set(kept["metrics"]) == set(g["metrics"])
             and all(np.shape(kept["metrics"][k])[2:] == np.shape(g["metrics"][k])[2:] for k in kept["metrics"]))
     if not same or set(kept["seeds"]) & set(g["seeds"]):
         return None

@@ -146,6 +146,9 @@ def test_merge_pools_more_seeds_of_the_same_experiment(tmp_path):
     with pytest.warns(UserWarning, match="not the same experiment"):
         g = report.load([a, c])["groups"]
     assert g[0]["seeds"] == [0, 1, 2] and g[0]["sampled"].tolist() == SAMPLED["hopper"]
+    # a default written out (num_envs=16) and left implicit are the same experiment
+    d = fake_run(str(tmp_path / "d"), ["hopper"], more, RANDOM, seeds=(3, 4, 5), static={})
+    assert report.load([a, d])["groups"][0]["seeds"] == [0, 1, 2, 3, 4, 5]
 
 
 def test_curve_carries_returns_forward_and_drops_nan_seeds(tmp_path):
