@@ -149,6 +149,13 @@ def test_merge_pools_more_seeds_of_the_same_experiment(tmp_path):
     # a default written out (num_envs=16) and left implicit are the same experiment
     d = fake_run(str(tmp_path / "d"), ["hopper"], more, RANDOM, seeds=(3, 4, 5), static={})
     assert report.load([a, d])["groups"][0]["seeds"] == [0, 1, 2, 3, 4, 5]
+    # a static key this library does not know (another version's run): the recorded dicts decide
+    e, f = (fake_run(str(tmp_path / n), ["hopper"], v, RANDOM, seeds=sd, static={"old_key": 1})
+            for n, v, sd in (("e", SAMPLED, (0, 1, 2)), ("f", more, (3, 4, 5))))
+    assert report.effective_static(report.load([e])["groups"][0]) == {"old_key": 1}
+    assert report.load([e, f])["groups"][0]["seeds"] == [0, 1, 2, 3, 4, 5]
+    with pytest.warns(UserWarning, match="not the same experiment"):
+        assert report.load([a, f])["groups"][0]["seeds"] == [0, 1, 2]
 
 
 def test_curve_carries_returns_forward_and_drops_nan_seeds(tmp_path):
