@@ -10,7 +10,6 @@ physics step). Same env states, same keys, only the action distribution differs.
 import sys, collections
 import numpy as np
 import jax, jax.numpy as jnp
-from mujoco.mjx._src import solver
 REC = collections.defaultdict(list)
 _orig = jax.lax.while_loop
 def counting_while(cond, body, init):
@@ -21,8 +20,7 @@ def counting_while(cond, body, init):
     out, n = _orig(c2, b2, (init, jnp.zeros((), jnp.int32)))
     jax.debug.callback(lambda v: REC["n"].append(np.asarray(v)), n)
     return out
-solver.jax.lax.while_loop = counting_while  # the module's `jax` is the package: patch the attribute it reads
-jax.lax.while_loop = counting_while
+jax.lax.while_loop = counting_while  # MJX's solver reads it from the jax package at trace time
 from mmpo_jax import envs
 from experiments.bench import random_actions
 task, batch, steps = sys.argv[1], int(sys.argv[2]), int(sys.argv[3])
