@@ -792,13 +792,14 @@ def throughput_markdown(doc):
                 "| task | total_steps | wall s | compile s | run s | eval s | projected wall s (1e6 steps) | note |",
                 "|---|---:|---:|---:|---:|---:|---:|---|"]
         for task, r in t34.items():
-            if task == "_total":
+            if task.startswith("_"):  # _total, _calls
                 continue
             out.append(f"| {task} | {_sweep_cells(r)} | {_f(r.get('projected_wall_s'), '.1f')} | "
                        f"{(r.get('error') or '')[:80]} |")
         tot = t34.get("_total")
         if tot:
             kind = "MEASURED" if tot.get("measured") else "PROJECTED (not measured)"
+            kind += f" over {tot['calls']} calls, an upper bound" if tot.get("calls") else ""
             out.append(f"\ntable3_4_wall_s = {_f(tot.get('table3_4_wall_s'), '.1f')} s ({kind}; "
                        f"{tot.get('tasks_done')}/{tot.get('tasks_planned')} tasks, concurrency "
                        f"{tot.get('concurrency')}, total_steps {tot.get('total_steps')}); measured wall of this "
@@ -1913,6 +1914,7 @@ def _table3_4_loop(flags, doc, budget, jobs, conc, total_steps, root, logs, env,
     t34_keys = {j["key"] for j in jobs if j["section"] == "table3_4"}
     t34_end = None
     conc_after = int(flags["concurrency_after"]) or conc
+    call = _start_call(doc, flags, root) if t34_keys else None
     while pending or running:
         cap = conc if t34_end is None and t34_keys else conc_after
         while pending and len(running) < cap and budget.allows("table3_4_none"):
@@ -1958,10 +1960,10 @@ def _table3_4_loop(flags, doc, budget, jobs, conc, total_steps, root, logs, env,
                     not any(j["key"] in t34_keys for j in pending):
                 t34_end = time.perf_counter()  # the total is written now: a later kill cannot lose it
                 _set_table3_4_total(flags, doc, done, len(t34_keys), conc, total_steps, t34_end - t_start,
-                                    mps_on, root)
+                                    mps_on, root, call=call)
     wall = time.perf_counter() - t_start
     if t34_keys and t34_end is None:  # stopped before Table 3.4 ended: the partial total / projection
-        _set_table3_4_total(flags, doc, done, len(t34_keys), conc, total_steps, wall, mps_on, root)
+        _set_table3_4_total(flags, doc, done, len(t34_keys), conc, total_steps, wall, mps_on, root, call=call)
     done = [(j, r) for j, r, _ in done]
     others = [r for j, r in done if j["section"] == "presets"]
     if len(jobs) > len(t34_keys):
@@ -1977,19 +1979,59 @@ def _nothing_left(row):
     return bool(lines) and all("already finished" in ln for ln in lines)
 
 
-def _set_table3_4_total(flags, doc, done, planned, conc, total_steps, wall, mps_on, root):
+def _call_key(flags, root):
+    """What makes two calls parts of one protocol run: the same runs_dir, widths and length."""
+    return {"runs_dir": root, "num_envs": int(flags["num_envs"]), "seeds": int(flags["seeds"]),
+            "total_steps": int(float(flags["total_steps"])), "tasks": flags["tasks"]}
+
+
+def _start_call(doc, flags, root):
+    """Append this call to table3_4's `_calls["calls"]` (wall unknown until its total is written, so a call
+    killed before then breaks the chain of walls) and return its index."""
+    calls = list(doc.doc.get("table3_4", {}).get("_calls", {}).get("calls", []))
+    calls.append({**_call_key(flags, root), "started": _now(), "wall_s": None, "resumed": None})
+    doc.set("table3_4", "_calls", {"calls": calls})
+    return len(calls) - 1
+
+
+def _earlier_calls(calls, index):
+    """(wall_s, n) of the calls this one continues: back to and including the last fresh (not
+    resumed) call of the same protocol run; None when that chain is broken (a call killed before it
+    wrote its wall, another protocol in between, or no fresh start on record)."""
+    me, wall, n = calls[index], 0.0, 0
+    key = {k: me[k] for k in ("runs_dir", "num_envs", "seeds", "total_steps", "tasks")}
+    for c in reversed(calls[:index]):
+        if any(c.get(k) != v for k, v in key.items()) or c.get("wall_s") is None:
+            return None
+        wall, n = wall + c["wall_s"], n + 1
+        if not c["resumed"]:
+            return wall, n
+    return None
+
+
+def _set_table3_4_total(flags, doc, done, planned, conc, total_steps, wall, mps_on, root, call=None):
     """Write Table 3.4's `_total`, unless every task was finished by an earlier call whose total
-    is already there (this call measured nothing new)."""
+    is already there (this call measured nothing new). `call`: this call's index in `_calls`; its
+    wall is recorded there, and a resumed call adds the walls of the calls it continues."""
     t34 = [(r, kept) for j, r, kept in done if j["section"] == "table3_4"]
     if t34 and all(kept for _, kept in t34) and "_total" in doc.doc.get("table3_4", {}):
         return
     # a task an earlier call finished did not run in this call's wall: it counts as resumed
     rows = [dict(r, resumed=r.get("resumed") or ["finished by an earlier call"]) if kept else r for r, kept in t34]
-    doc.set("table3_4", "_total", _table3_4_total(flags, rows, planned, conc, total_steps, wall, mps_on, root))
+    earlier = None
+    if call is not None:
+        calls = [dict(c) for c in doc.doc["table3_4"]["_calls"]["calls"]]
+        calls[call].update(wall_s=wall, resumed=any(r.get("resumed") for r in rows))
+        doc.set("table3_4", "_calls", {"calls": calls})
+        earlier = _earlier_calls(calls, call) if calls[call]["resumed"] else None
+    doc.set("table3_4", "_total", _table3_4_total(flags, rows, planned, conc, total_steps, wall, mps_on, root,
+                                                  earlier=earlier))
 
 
-def _table3_4_total(flags, done, planned, conc, total_steps, wall, mps_on, root):
-    """Table 3.4's total: measured (all seven tasks, 1e6 steps, none resumed) or labelled a projection."""
+def _table3_4_total(flags, done, planned, conc, total_steps, wall, mps_on, root, earlier=None):
+    """Table 3.4's total: measured (all seven tasks, 1e6 steps, none resumed), measured over several
+    calls (resumed, with `earlier` = (wall_s, n) of the calls before this one: their walls add up to an
+    upper bound of one uninterrupted run's), or labelled a projection."""
     f = FULL_TOTAL_STEPS / total_steps
     resumed = [r["task"] for r in done if r.get("resumed")]
     measured = (total_steps == FULL_TOTAL_STEPS and len(done) == planned and planned == len(envs.NAMES)
@@ -2002,8 +2044,15 @@ def _table3_4_total(flags, done, planned, conc, total_steps, wall, mps_on, root)
     if resumed:
         total["note"] = ("some tasks resumed from an earlier call's checkpoints: the protocol's wall time is "
                          "this call's plus the earlier call's")
+    complete = total_steps == FULL_TOTAL_STEPS and len(done) == planned and planned == len(envs.NAMES)
     if measured:
         total["table3_4_wall_s"] = wall
+    elif complete and earlier is not None:
+        total.update(table3_4_wall_s=earlier[0] + wall, measured=True, calls=earlier[1] + 1,
+                     earlier_calls_wall_s=earlier[0],
+                     note=(f"the sum of {earlier[1] + 1} calls' walls on one runs_dir (each later call resumed "
+                           "from the checkpoints): an upper bound on one uninterrupted run's wall, since a "
+                           "resume reloads its programs and redoes up to one checkpoint chunk"))
     elif done:
         # projection: this wall time, run time scaled to 1e6 steps (spread over `conc` slots), and the
         # missing tasks at the mean projected wall of the finished ones, also over `conc` slots

@@ -250,6 +250,42 @@ def test_table3_4_total_is_measured_only_when_every_task_ran_in_this_call():
     assert doc.doc["table3_4"]["_total"] == {"table3_4_wall_s": 404.0, "measured": True}  # kept, not 4 s
 
 
+def test_table3_4_total_over_calls_adds_the_walls_of_the_calls_a_resume_continues():
+    """A protocol run split over calls (max_seconds, then a resume on the same runs_dir): the resumed
+    call's total is the sum of the chain's walls, measured over 2 calls; a call killed before it wrote
+    its wall, or another protocol in between, breaks the chain and nothing is summed."""
+    from mmpo_jax import envs
+
+    _, flags = bench.parse_flags(["table3_4", "total_steps=1e6", "num_envs=16"])
+    row = {"wall_s": 100.0, "run_s": 80.0, "projected_wall_s": 100.0}
+    jobs = [{"section": "table3_4", "key": t, "task": t} for t in envs.NAMES]
+    first = [(j, dict(row, task=j["task"]), False) for j in jobs[:4]]  # three interrupted, not done
+    second = [(j, r, True) for j, r, _ in first] + [
+        (j, dict(row, task=j["task"], resumed=["resumed from checkpoint at iteration 305/488"]), False)
+        for j in jobs[4:]]
+
+    def protocol(doc, walls, runs="/r", fl=flags):
+        for parts, wall in walls:
+            bench._set_table3_4_total(fl, doc, parts, 7, 7, 10 ** 6, wall, True, runs,
+                                      call=bench._start_call(doc, fl, runs))
+        return doc.doc["table3_4"]["_total"]
+
+    total = protocol(_Doc(), [(first, 560.0), (second, 150.0)])
+    assert total["measured"] and total["table3_4_wall_s"] == 710.0 and total["calls"] == 2
+    assert total["earlier_calls_wall_s"] == 560.0 and "upper bound" in total["note"]
+    doc = _Doc()
+    bench._start_call(doc, flags, "/r")  # a call killed before its total: its wall is unknown
+    total = protocol(doc, [(second, 150.0)])
+    assert not total["measured"] and "calls" not in total and "earlier call" in total["note"]
+    doc = _Doc()
+    protocol(doc, [(first, 560.0)])
+    _, other = bench.parse_flags(["table3_4", "total_steps=1e6", "num_envs=64"])
+    protocol(doc, [(first, 300.0)], fl=other)  # another protocol run on the same runs_dir in between
+    total = protocol(doc, [(second, 150.0)])
+    assert not total["measured"] and "calls" not in total
+    assert [c["wall_s"] for c in doc.doc["table3_4"]["_calls"]["calls"]] == [560.0, 300.0, 150.0]
+
+
 def test_train_split_times_collect_and_update_apart(tmp_path):
     out = str(tmp_path)
     bench.main(["train", "tasks=point_mass", "split=1", "profile=1", f"out={out}", *TINY_TRAIN])
