@@ -2034,8 +2034,8 @@ def _table3_4_total(flags, done, planned, conc, total_steps, wall, mps_on, root,
     upper bound of one uninterrupted run's), or labelled a projection."""
     f = FULL_TOTAL_STEPS / total_steps
     resumed = [r["task"] for r in done if r.get("resumed")]
-    measured = (total_steps == FULL_TOTAL_STEPS and len(done) == planned and planned == len(envs.NAMES)
-                and not resumed)
+    complete = total_steps == FULL_TOTAL_STEPS and len(done) == planned and planned == len(envs.NAMES)
+    measured = complete and not resumed
     extra = sum(r["run_s"] for r in done) * (f - 1.0) / conc
     total = {"measured_wall_s": wall, "tasks_planned": planned, "tasks_done": len(done),
              "concurrency": conc, "total_steps": total_steps, "seeds": int(flags["seeds"]),
@@ -2044,7 +2044,6 @@ def _table3_4_total(flags, done, planned, conc, total_steps, wall, mps_on, root,
     if resumed:
         total["note"] = ("some tasks resumed from an earlier call's checkpoints: the protocol's wall time is "
                          "this call's plus the earlier call's")
-    complete = total_steps == FULL_TOTAL_STEPS and len(done) == planned and planned == len(envs.NAMES)
     if measured:
         total["table3_4_wall_s"] = wall
     elif complete and earlier is not None:
