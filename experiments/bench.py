@@ -1989,7 +1989,7 @@ def _start_call(doc, flags, root):
     """Append this call to table3_4's `_calls["calls"]` (wall unknown until its total is written, so a call
     killed before then breaks the chain of walls) and return its index."""
     calls = list(doc.doc.get("table3_4", {}).get("_calls", {}).get("calls", []))
-    calls.append({**_call_key(flags, root), "started": _now(), "wall_s": None, "resumed": None})
+    calls.append({"protocol": _call_key(flags, root), "started": _now(), "wall_s": None, "resumed": None})
     doc.set("table3_4", "_calls", {"calls": calls})
     return len(calls) - 1
 
@@ -1998,10 +1998,9 @@ def _earlier_calls(calls, index):
     """(wall_s, n) of the calls this one continues: back to and including the last fresh (not
     resumed) call of the same protocol run; None when that chain is broken (a call killed before it
     wrote its wall, another protocol in between, or no fresh start on record)."""
-    me, wall, n = calls[index], 0.0, 0
-    key = {k: me[k] for k in ("runs_dir", "num_envs", "seeds", "total_steps", "tasks")}
+    wall, n = 0.0, 0
     for c in reversed(calls[:index]):
-        if any(c.get(k) != v for k, v in key.items()) or c.get("wall_s") is None:
+        if c.get("protocol") != calls[index]["protocol"] or c.get("wall_s") is None:
             return None
         wall, n = wall + c["wall_s"], n + 1
         if not c["resumed"]:
