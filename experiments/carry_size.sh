@@ -1,6 +1,6 @@
 #!/bin/bash
 # Before a `run` call: the bytes the device tool sends (tracked and untracked-not-ignored files plus the
-# carried paths) against its 64 MiB limit; exit 1 when over. Usage: bash experiments/carry_size.sh .whl .gpu/loops.py
+# carried paths) against its 64 MiB limit; exit 1 when over. Usage: bash experiments/carry_size.sh .whl
 # The thirteenth session's last call was refused for size (33 MB of tracked results + the 32 MB .whl/).
 # mujoco-studio, mujoco-studio-wasm and pyopengl (14 MB) are never imported by this library's code path
 # (checked on CPU with an import blocker: a swimmer + halfcheetah sweep ran), so move them out of .whl/:
