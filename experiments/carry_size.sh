@@ -4,7 +4,7 @@
 # The thirteenth session's last call was refused for size (33 MB of tracked results + the 32 MB .whl/).
 # mujoco-studio, mujoco-studio-wasm and pyopengl (14 MB) are never imported by this library's code path
 # (checked on CPU with an import blocker: a swimmer + halfcheetah sweep ran), so move them out of .whl/:
-#   mkdir -p .whl-unused && mv .whl/mujoco_studio* .whl/pyopengl* .whl-unused/   (and git-exclude /.whl-unused/)
+#   mkdir -p .whl-unused && mv .whl/mujoco_studio* .whl/pyopengl* .whl-unused/   (.gitignore lists /.whl-unused/)
 cd "$(git rev-parse --show-toplevel)" || exit 2
 # Sizes are disk usage in KiB (du's blocks, not bytes): 66 MB of bytes (62.9 MiB) was refused, 65.2 MiB of blocks.
 tree=$(git ls-files -z -co --exclude-standard | xargs -0 -r du -k 2>/dev/null | awk '{s += $1} END {print s + 0}')  # (xargs may split: no du -c total)
