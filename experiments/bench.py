@@ -800,6 +800,8 @@ def throughput_markdown(doc):
         if tot:
             kind = "MEASURED" if tot.get("measured") else "PROJECTED (not measured)"
             kind += f" over {tot['calls']} calls, an upper bound" if tot.get("calls") else ""
+            if "wall_lower_bound_s" in tot:
+                kind = "UNKNOWN: the earlier calls' walls are not on record; this call's is a lower bound"
             out.append(f"\ntable3_4_wall_s = {_f(tot.get('table3_4_wall_s'), '.1f')} s ({kind}; "
                        f"{tot.get('tasks_done')}/{tot.get('tasks_planned')} tasks, concurrency "
                        f"{tot.get('concurrency')}, total_steps {tot.get('total_steps')}); measured wall of this "
@@ -1881,12 +1883,17 @@ def stop_mps(extra):
             pass
 
 
+def _resumed_lines(log_path):
+    """The lines of a sweep's log that say it resumed from a checkpoint or found a group finished."""
+    with open(log_path) as fh:
+        return [ln for ln in fh.read().splitlines() if "resumed from checkpoint" in ln or "already finished" in ln]
+
+
 def _job_row(job, proc, wall, over, conc, total_steps, log_path):
     """The results row of one finished (or stopped) sweep subprocess."""
     row = {"task": job["task"], "wall_s": wall, "total_steps": total_steps, "returncode": proc.returncode,
            "command": " ".join(job["cmd"][1:]), "concurrency": conc, "log": log_path, "run_dir": job["out"]}
-    with open(log_path) as fh:  # a resumed sweep's wall holds only the rest of the protocol
-        resumed = [ln for ln in fh.read().splitlines() if "resumed from checkpoint" in ln or "already finished" in ln]
+    resumed = _resumed_lines(log_path)  # a resumed sweep's wall holds only the rest of the protocol
     if resumed:
         row["resumed"] = resumed
         row["note"] = "resumed from a checkpoint of an earlier call: add that call's wall time"
@@ -1915,6 +1922,7 @@ def _table3_4_loop(flags, doc, budget, jobs, conc, total_steps, root, logs, env,
     t34_end = None
     conc_after = int(flags["concurrency_after"]) or conc
     call = _start_call(doc, flags, root) if t34_keys else None
+    stopping = False
     while pending or running:
         cap = conc if t34_end is None and t34_keys else conc_after
         while pending and len(running) < cap and budget.allows("table3_4_none"):
@@ -1930,9 +1938,18 @@ def _table3_4_loop(flags, doc, budget, jobs, conc, total_steps, root, logs, env,
                 doc.set(job["section"], job["key"], {"error": "not started: max_seconds", "total_steps": total_steps})
             pending = []
         time.sleep(0.5)
+        over = budget.elapsed() > limit + 1e-9 and limit < float("inf")
+        if over and running and not stopping:
+            stopping = True  # stop every sweep at once, so their shutdowns overlap
+            if call is not None:  # this call's wall so far, before the shutdowns that hard_seconds may cut
+                _record_call_wall(doc, call, time.perf_counter() - t_start,
+                                  any(r.get("resumed") or kept for _, r, kept in done) or
+                                  any(_resumed_lines(v[4]) for v in running.values()))
+            for _, proc, *_ in running.values():
+                if proc.poll() is None:
+                    proc.terminate()
         for key in list(running):
             job, proc, t0, log, log_path = running[key]
-            over = budget.elapsed() > limit + 1e-9 and limit < float("inf")
             if proc.poll() is None and not over:
                 continue
             if proc.poll() is None:
@@ -1994,6 +2011,16 @@ def _start_call(doc, flags, root):
     return len(calls) - 1
 
 
+def _record_call_wall(doc, index, wall, resumed):
+    """Write call `index`'s wall (and whether it resumed) into table3_4's `_calls` now. Done when
+    max_seconds stops the sweeps, before their shutdowns, so a hard_seconds kill during them still
+    leaves the wall a later resumed call adds up (the call's total overwrites it with the whole wall)."""
+    calls = [dict(c) for c in doc.doc["table3_4"]["_calls"]["calls"]]
+    calls[index].update(wall_s=wall, resumed=bool(resumed))
+    doc.set("table3_4", "_calls", {"calls": calls})
+    return calls
+
+
 def _earlier_calls(calls, index):
     """(wall_s, n) of the calls this one continues: back to and including the last fresh (not
     resumed) call of the same protocol run; None when that chain is broken (a call killed before it
@@ -2019,9 +2046,8 @@ def _set_table3_4_total(flags, doc, done, planned, conc, total_steps, wall, mps_
     rows = [dict(r, resumed=r.get("resumed") or ["finished by an earlier call"]) if kept else r for r, kept in t34]
     earlier = None
     if call is not None:
-        calls = [dict(c) for c in doc.doc["table3_4"]["_calls"]["calls"]]
-        calls[call].update(wall_s=wall, resumed=any(r.get("resumed") for r in rows))
-        doc.set("table3_4", "_calls", {"calls": calls})
+        before = doc.doc["table3_4"]["_calls"]["calls"][call].get("resumed")  # as recorded at max_seconds
+        calls = _record_call_wall(doc, call, wall, before or any(r.get("resumed") for r in rows))
         earlier = _earlier_calls(calls, call) if calls[call]["resumed"] else None
     doc.set("table3_4", "_total", _table3_4_total(flags, rows, planned, conc, total_steps, wall, mps_on, root,
                                                   earlier=earlier))
@@ -2051,14 +2077,24 @@ def _table3_4_total(flags, done, planned, conc, total_steps, wall, mps_on, root,
                      note=(f"the sum of {earlier[1] + 1} calls' walls on one runs_dir (each later call resumed "
                            "from the checkpoints): an upper bound on one uninterrupted run's wall, since a "
                            "resume reloads its programs and redoes up to one checkpoint chunk"))
+    elif resumed and earlier is None:
+        # the calls before this one left no chain of walls (one was killed before it wrote its wall):
+        # this call's wall is only a lower bound, and no figure is given
+        total["table3_4_wall_s"] = None
+        total["wall_lower_bound_s"] = wall
+        total["note"] = ("some tasks resumed from an earlier call's checkpoints, but the earlier calls' walls "
+                         "are not on record (a call killed before it wrote its wall, or another protocol run "
+                         "in between): no total; this call's wall is a lower bound")
     elif done:
-        # projection: this wall time, run time scaled to 1e6 steps (spread over `conc` slots), and the
-        # missing tasks at the mean projected wall of the finished ones, also over `conc` slots
+        # projection: the walls so far (earlier calls of a resumed chain included), run time scaled to
+        # 1e6 steps (spread over `conc` slots), and the missing tasks at the mean projected wall of the
+        # finished ones, also over `conc` slots
         missing = len([t for t in envs.NAMES if t not in {r["task"] for r in done}])
         mean_proj = float(np.mean([r["projected_wall_s"] for r in done]))
-        total["table3_4_wall_s"] = wall + extra + missing * mean_proj / conc
+        so_far = wall + (earlier[0] if earlier else 0.0)
+        total["table3_4_wall_s"] = so_far + extra + missing * mean_proj / conc
         total["projected"] = True
-        total["projection"] = ("PROJECTED, not measured: measured wall + sum(run_s) x (1e6/total_steps - 1) / "
+        total["projection"] = ("PROJECTED, not measured: measured walls + sum(run_s) x (1e6/total_steps - 1) / "
                                "concurrency + missing tasks x mean projected task wall / concurrency")
     return total
 

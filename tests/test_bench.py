@@ -277,13 +277,47 @@ def test_table3_4_total_over_calls_adds_the_walls_of_the_calls_a_resume_continue
     bench._start_call(doc, flags, "/r")  # a call killed before its total: its wall is unknown
     total = protocol(doc, [(second, 150.0)])
     assert not total["measured"] and "calls" not in total and "earlier call" in total["note"]
+    assert total["table3_4_wall_s"] is None and total["wall_lower_bound_s"] == 150.0  # no figure, a bound
+    doc = _Doc()  # the same kill after max_seconds had recorded the wall: the chain holds
+    bench._record_call_wall(doc, bench._start_call(doc, flags, "/r"), 545.0, False)
+    total = protocol(doc, [(second, 150.0)])
+    assert total["measured"] and total["table3_4_wall_s"] == 695.0 and total["calls"] == 2
     doc = _Doc()
     protocol(doc, [(first, 560.0)])
     _, other = bench.parse_flags(["table3_4", "total_steps=1e6", "num_envs=64"])
     protocol(doc, [(first, 300.0)], fl=other)  # another protocol run on the same runs_dir in between
     total = protocol(doc, [(second, 150.0)])
-    assert not total["measured"] and "calls" not in total
+    assert not total["measured"] and "calls" not in total and total["table3_4_wall_s"] is None
     assert [c["wall_s"] for c in doc.doc["table3_4"]["_calls"]["calls"]] == [560.0, 300.0, 150.0]
+
+
+def test_table3_4_stop_signals_every_sweep_at_once_and_records_the_wall_first(tmp_path):
+    """At max_seconds every running sweep gets SIGTERM before any is waited for (their shutdowns
+    overlap), and the call's wall and resumed flag are on record before the shutdowns."""
+    import sys
+
+    child = ("import signal, sys, time\n"
+             "def stop(*_):\n"
+             "    print('term', time.time(), flush=True); time.sleep(1.0); print('exit', time.time(), flush=True)\n"
+             "    sys.exit(1)\n"
+             "signal.signal(signal.SIGTERM, stop)\n"
+             "print('[x/mmpo] resumed from checkpoint at iteration 3/9', flush=True)\n"
+             "time.sleep(120)\n")
+    jobs = [{"section": "table3_4", "key": t, "task": t, "out": str(tmp_path / t), "cmd": [sys.executable, "-c", child]}
+            for t in ("swimmer", "hopper")]
+    _, flags = bench.parse_flags(["table3_4", "max_seconds=2", "total_steps=1e6"])
+    os.makedirs(tmp_path / "logs")
+    doc = _Doc()
+    bench._table3_4_loop(flags, doc, bench.Budget(2.0), jobs, 2, 10 ** 6, str(tmp_path / "runs"),
+                         str(tmp_path / "logs"), dict(os.environ), False)
+    times = {}
+    for t in ("swimmer", "hopper"):
+        with open(tmp_path / "logs" / f"{t}.log") as f:
+            times[t] = {w.split()[0]: float(w.split()[1]) for w in f.read().splitlines() if w[:4] in ("term", "exit")}
+    assert max(v["term"] for v in times.values()) < min(v["exit"] for v in times.values()), times
+    assert all("killed at max_seconds" in doc.doc["table3_4"][t]["error"] for t in ("swimmer", "hopper"))
+    (call,) = doc.doc["table3_4"]["_calls"]["calls"]
+    assert call["wall_s"] >= 2.0 and call["resumed"] is True  # the killed sweeps had resumed
 
 
 def test_train_split_times_collect_and_update_apart(tmp_path):
