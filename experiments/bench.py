@@ -1837,7 +1837,8 @@ def run_table3_4(flags, doc, budget):
 def start_mps(root):
     """Start an MPS control daemon (CUDA kernels of several processes then share the GPU at once,
     instead of time-slicing) with its pipe and log folders under root, and check that a JAX client
-    runs through it. Returns (environment additions or None, message)."""
+    runs through it. A daemon of an earlier call (killed at its time limit before stop_mps) that a
+    client cannot use is quit and replaced once. Returns (environment additions or None, message)."""
     import shutil
     import subprocess
 
@@ -1849,25 +1850,40 @@ def start_mps(root):
     for d in extra.values():
         os.makedirs(d, exist_ok=True)
     env = dict(os.environ, **extra)
+    how = "daemon running"
     try:
-        started = subprocess.run([exe, "-d"], env=env, capture_output=True, text=True, timeout=30)
-        # rc != 0 with our pipe folder: most often the daemon of an earlier call on this (warm) machine,
-        # killed at its time limit before stop_mps; the client check below tells whether it serves
-        reused = started.returncode != 0
-        if reused and subprocess.run([exe], input="get_server_list\n", env=env, capture_output=True, text=True,
-                                     timeout=30).returncode:
-            return None, f"mps: daemon did not start (rc {started.returncode}: {started.stderr[-300:]})"
-        check = subprocess.run([sys.executable, "-c", "import jax.numpy as j; print(float(j.ones(2).sum()))"],
-                               env=dict(env, XLA_PYTHON_CLIENT_PREALLOCATE="false"), capture_output=True,
-                               text=True, timeout=120)
+        for attempt in (1, 2):
+            started = subprocess.run([exe, "-d"], env=env, capture_output=True, text=True, timeout=30)
+            # rc != 0 with our pipe folder: most often the daemon of an earlier call on this (warm)
+            # machine, killed at its time limit before stop_mps; the client check tells whether it serves
+            reused = started.returncode != 0
+            if reused and subprocess.run([exe], input="get_server_list\n", env=env, capture_output=True,
+                                         text=True, timeout=30).returncode:
+                return None, f"mps: daemon did not start (rc {started.returncode}: {started.stderr[-300:]})"
+            failure = _mps_client_failure(env)
+            if not failure:
+                break
+            stop_mps(extra)
+            if not reused or attempt == 2:
+                return None, f"mps: a JAX client failed through it ({failure}); processes time-slice the GPU"
+            how = "an earlier call's daemon failed a client, so it was replaced"
     except (OSError, subprocess.TimeoutExpired) as err:
         stop_mps(extra)
         return None, f"mps: {type(err).__name__}: {err}; processes time-slice the GPU"
-    if check.returncode or "2.0" not in check.stdout:
-        stop_mps(extra)
-        return None, f"mps: a JAX client failed through it ({check.stderr[-300:]}); processes time-slice the GPU"
-    how = "an earlier call's daemon reused" if reused else "daemon running"
+    if reused:
+        how = "an earlier call's daemon reused"
     return extra, f"mps: {how} ({extra['CUDA_MPS_PIPE_DIRECTORY']}); sweeps share the GPU"
+
+
+def _mps_client_failure(env):
+    """'' when a JAX client computes through the MPS daemon of `env`, else the tail of its stderr."""
+    import subprocess
+
+    check = subprocess.run([sys.executable, "-c", "import jax.numpy as j; print(float(j.ones(2).sum()))"],
+                           env=dict(env, XLA_PYTHON_CLIENT_PREALLOCATE="false"), capture_output=True,
+                           text=True, timeout=120)
+    ok = check.returncode == 0 and "2.0" in check.stdout
+    return "" if ok else (check.stderr[-300:] or f"exit {check.returncode}")
 
 
 def stop_mps(extra):

@@ -320,6 +320,39 @@ def test_table3_4_stop_signals_every_sweep_at_once_and_records_the_wall_first(tm
     assert call["wall_s"] >= 2.0 and call["resumed"] is True  # the killed sweeps had resumed
 
 
+def test_mps_replaces_a_stale_daemon_that_fails_a_client_once(tmp_path, monkeypatch):
+    """start_mps with a fake nvidia-cuda-mps-control on PATH: a daemon left by a killed call (the
+    '-d' start fails) that a client cannot use is quit and started afresh once; a fresh daemon that
+    fails, or a replacement that fails too, gives up and the sweeps time-slice."""
+    bin_dir, state = tmp_path / "bin", tmp_path / "state"
+    bin_dir.mkdir()
+    exe = bin_dir / "nvidia-cuda-mps-control"
+    exe.write_text("#!/bin/sh\n"
+                   f"S={state}\n"
+                   'if [ "$1" = -d ]; then echo start >> $S.log; [ -e $S ] && exit 1; touch $S; exit 0; fi\n'
+                   'read cmd; echo "$cmd" >> $S.log; [ "$cmd" = quit ] && rm -f $S; exit 0\n')
+    exe.chmod(0o755)
+    monkeypatch.setenv("PATH", f"{bin_dir}{os.pathsep}{os.environ['PATH']}")
+
+    def run(stale, answers):
+        state.touch() if stale else state.unlink(missing_ok=True)
+        open(f"{state}.log", "w").close()
+        replies = iter(answers)
+        monkeypatch.setattr(bench, "_mps_client_failure", lambda env: next(replies))
+        extra, msg = bench.start_mps(str(tmp_path / "root"))
+        with open(f"{state}.log") as f:
+            return extra, msg, f.read().split()
+
+    extra, msg, log = run(True, ["no CUDA platform", ""])
+    assert extra and "replaced" in msg and log == ["start", "get_server_list", "quit", "start"], (msg, log)
+    extra, msg, log = run(True, [""])
+    assert extra and "reused" in msg and log == ["start", "get_server_list"]
+    extra, msg, log = run(False, ["no CUDA platform"])
+    assert extra is None and "no CUDA platform" in msg and log == ["start", "quit"]
+    extra, msg, log = run(True, ["bad", "still bad"])
+    assert extra is None and "still bad" in msg and log == ["start", "get_server_list", "quit", "start", "quit"]
+
+
 def test_train_split_times_collect_and_update_apart(tmp_path):
     out = str(tmp_path)
     bench.main(["train", "tasks=point_mass", "split=1", "profile=1", f"out={out}", *TINY_TRAIN])
