@@ -142,7 +142,7 @@ def collect(docs, device=None):
             out["table3_4"] = dict(total, source=path)
     out["jax_version"] = ", ".join(sorted(v for v in jax_versions if v))
     out["date"] = max(dates) if dates else datetime.date.today().isoformat()
-    if "table3_4" in out and "table3_4_wall_s" in out["table3_4"]:
+    if "table3_4" in out and out["table3_4"].get("table3_4_wall_s") is not None:  # None: no figure (bench)
         out["table3_4_wall_s"] = out["table3_4"]["table3_4_wall_s"]
         out["table3_4_wall_s_measured"] = bool(out["table3_4"].get("measured"))
     b, o = out.get("brax_ppo", {}).get("halfcheetah"), out.get("ours_ppo_same_config", {}).get("halfcheetah")

@@ -74,6 +74,11 @@ def test_table3_4_total_carries_its_measured_flag():
     out = latest.collect([("t.json", _throughput_doc(H100, table3_4={"_total": total}))])
     assert out["table3_4_wall_s"] == 850.0 and out["table3_4_wall_s_measured"] is False
     assert "PROJECTED" in latest.markdown(out)
+    unknown = {"measured_wall_s": 297.7, "table3_4_wall_s": None, "wall_lower_bound_s": 297.7,
+               "measured": False, "measured_at": "2026-12-19T22:37:24"}  # a resume with no earlier walls
+    out = latest.collect([("t.json", _throughput_doc(H100, table3_4={"_total": unknown}))])
+    assert "table3_4_wall_s" not in out and "table3_4_wall_s" in out["missing"]
+    assert "not measured" in latest.markdown(out)
 
 
 def test_cards_are_never_mixed():
