@@ -1968,9 +1968,8 @@ def _table3_4_loop(flags, doc, budget, jobs, conc, total_steps, root, logs, env,
             job, proc, t0, log, log_path = running[key]
             if proc.poll() is None and not over:
                 continue
-            if proc.poll() is None:
-                proc.terminate()
-                try:
+            if proc.poll() is None:  # signalled once, when the limit was reached: a second SIGTERM
+                try:                  # would interrupt the sweep's own shutdown (its last checkpoint)
                     proc.wait(30)
                 except subprocess.TimeoutExpired:
                     proc.kill()
