@@ -19,9 +19,6 @@ each its own compiled program; timed as the best of `repeats` calls after a warm
     norm          + the running observation statistics, reward scaling and episode returns, carried
                   as the library carries them; stacks the reward
     library       `rollout.collect` as training runs it (stacked Transition, `device_loops.opaque`)
-    packed        `rollout.collect(pack=True)`: one stacked [N, K] output per step
-    lp_after      `rollout.collect(log_prob_after=True)`: log-probs after the scan
-    packed_lp     both
 
 Per variant: ms per step, its compile seconds, and the op counts of the compiled step loop's body
 (the while loop with `steps` trips) in the optimised HLO: fusions, copies, custom calls (cuBLAS /
@@ -45,9 +42,7 @@ from collections import Counter
 DEFAULTS = {"tasks": "inverted_pendulum", "shapes": "", "runs": "12", "num_envs": "16",
             "steps": "128", "repeats": "3", "variants": "all", "hlo": "0", "out": "benchmarks",
             "max_seconds": "0", "command_buffers": "1"}
-VARIANTS = ("raw", "raw_normal", "runs_raw", "policy", "policy_flat", "policy_nested", "norm", "library", "packed", "lp_after", "packed_lp")
-_COLLECT_OPTIONS = {"library": {}, "packed": {"pack": True}, "lp_after": {"log_prob_after": True},
-                    "packed_lp": {"pack": True, "log_prob_after": True}}
+VARIANTS = ("raw", "raw_normal", "runs_raw", "policy", "policy_flat", "policy_nested", "norm", "library")
 
 
 def parse_flags(argv: list[str]) -> dict:
@@ -201,13 +196,11 @@ def build_programs(task: str, runs: int, num_envs: int, steps: int, variants):
                                                policy_actions=v != "runs_raw", nested=v == "policy_nested")))
             args = args_runs
         else:
-            opts = _COLLECT_OPTIONS[v]
-
-            def one(policy, collector, key, gamma, iteration, opts=opts):
+            def one(policy, collector, key, gamma, iteration):
                 zero = device_loops.runtime_zero(iteration)  # as training passes it
                 return rollout.collect(env, trainer.nets, policy, collector, key, gamma, steps,
                                        static.normalize_obs, static.scale_reward, static.clip_actions,
-                                       zero, **opts)
+                                       zero)
             fn = jax.jit(jax.vmap(one))
             args = args_runs
         compiled = fn.lower(*args).compile()

@@ -9,7 +9,7 @@ from experiments import rollout_probe
 
 
 def test_bad_flags_name_the_choices():
-    with pytest.raises(SystemExit, match=r"bad variant\(s\) \['nope'\].*choices: all or .*packed_lp"):
+    with pytest.raises(SystemExit, match=r"bad variant\(s\) \['nope'\].*choices: all or .*library"):
         rollout_probe.parse_flags(["variants=raw,nope"])
     with pytest.raises(SystemExit, match="bad shape '12by16'"):
         rollout_probe.parse_flags(["shapes=12by16"])
@@ -25,7 +25,7 @@ def test_shapes_default_to_runs_and_envs():
 
 
 def test_small_run_times_and_counts_each_variant(tmp_path):
-    variants = ["raw", "runs_raw", "policy_flat", "library", "packed_lp"]
+    variants = ["raw", "runs_raw", "policy_flat", "library"]
     rollout_probe.main(["tasks=point_mass", "shapes=2x4", "steps=6", "repeats=1", "hlo=1",
                         f"variants={','.join(variants)}", f"out={tmp_path}"])
     doc = json.loads((tmp_path / "cpu-rollout-probe.json").read_text())
