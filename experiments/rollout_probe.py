@@ -4,8 +4,9 @@
     python -m experiments.rollout_probe tasks=inverted_pendulum,swimmer shapes=12x16,48x4 out=DIR
 
 For each task and shape R x N (R runs of N environments, batch R * N), every variant below runs the
-same `steps` sequential steps from the same states (the initial states after one warm-up rollout),
-each its own compiled program; timed as the best of `repeats` calls after a warm-up call:
+same `steps` sequential steps from the same states (the initial states after one warm-up rollout, or
+with `train_iters=K` the states and policies after K MMPO training iterations), each its own
+compiled program; timed as the best of `repeats` calls after a warm-up call:
 
     raw           uniform random actions, one vmap(env.step) over the R * N batch (bench's raw runner)
     raw_normal    the same with clip(N(0, 1), -1, 1) actions (the initial policy's distribution)
@@ -41,7 +42,7 @@ from collections import Counter
 
 DEFAULTS = {"tasks": "inverted_pendulum", "shapes": "", "runs": "12", "num_envs": "16",
             "steps": "128", "repeats": "3", "variants": "all", "hlo": "0", "out": "benchmarks",
-            "max_seconds": "0", "command_buffers": "1"}
+            "max_seconds": "0", "command_buffers": "1", "train_iters": "0"}
 VARIANTS = ("raw", "raw_normal", "runs_raw", "policy", "policy_flat", "policy_nested", "norm", "library")
 
 
@@ -162,9 +163,12 @@ def _scan_policy_flat(env, nets, runs: int, steps: int, clip: bool):
     return jax.jit(run)
 
 
-def build_programs(task: str, runs: int, num_envs: int, steps: int, variants):
+def build_programs(task: str, runs: int, num_envs: int, steps: int, variants, train_iters: int = 0):
     """Yields (variant, {compiled, args, compile_s}) one variant at a time (compiled just before it
-    is yielded, so a time limit keeps what was timed), all from one set of R x N states."""
+    is yielded, so a time limit keeps what was timed), all from one set of R x N states: the initial
+    states after one rollout, or (train_iters > 0) the states and policies after that many MMPO
+    training iterations, as training steps them (trained policies may steer the envs into states
+    whose physics costs more per step than under random actions)."""
     import jax
 
     from experiments import bench
@@ -177,8 +181,13 @@ def build_programs(task: str, runs: int, num_envs: int, steps: int, variants):
     hps = bench.run_hparams("mmpo", runs)
     trainer = make_trainer(static, env)
     states = bench._init_states(trainer, hps)
-    warm = jax.jit(jax.vmap(lambda st, hp: trainer.collect(st, hp, st.key)[0]))
-    collectors = bench._block(warm(states, hps))  # one rollout away from the reset states
+    if train_iters > 0:
+        run = jax.jit(jax.vmap(lambda st, hp: trainer.run(st, hp, train_iters)[0]))
+        states = bench._block(run(states, hps))
+        collectors = states.collector
+    else:
+        warm = jax.jit(jax.vmap(lambda st, hp: trainer.collect(st, hp, st.key)[0]))
+        collectors = bench._block(warm(states, hps))  # one rollout away from the reset states
     policy = states.algo.policy
     keys = jax.vmap(lambda k: jax.random.fold_in(k, 1))(states.key)
     args_runs = (policy, collectors, keys, hps.gamma, states.iteration)
@@ -289,11 +298,12 @@ def main(argv=None) -> None:
                 print(f"max_seconds: skipping {task} {runs}x{num_envs}", flush=True)
                 continue
             raw_ms = None
-            for v, prog in build_programs(task, runs, num_envs, steps, flags["variants"]):
+            for v, prog in build_programs(task, runs, num_envs, steps, flags["variants"], int(flags["train_iters"])):
                 ms = time_program(prog, repeats) / steps * 1e3
                 raw_ms = ms if v == "raw" else raw_ms
                 text = prog["compiled"].as_text() or ""
                 row = {"task": task, "runs": runs, "num_envs": num_envs, "variant": v, "ms_per_step": ms,
+                       "train_iters": int(flags["train_iters"]),
                        "vs_raw": ms / raw_ms if raw_ms else float("nan"), "compile_s": prog["compile_s"],
                        "body_ops": body_op_counts(text, steps)}
                 if flags["hlo"] == "1":

@@ -60,3 +60,12 @@ ENTRY %main () -> f32[4] {
     assert ops["fusion"] == 1 and ops["copy"] == 1 and ops["custom-call"] == 1 and ops["bitcast"] == 1
     assert ops["kernels"] == 3  # parameter, bitcast and tuple launch nothing
     assert rollout_probe.body_op_counts(text, 8) == {}
+
+
+def test_from_trained_states(tmp_path):
+    """train_iters=1: the variants step from the states and policies one training iteration reached."""
+    rollout_probe.main(["tasks=point_mass", "shapes=2x4", "steps=6", "repeats=1", "variants=raw,library",
+                        "train_iters=1", f"out={tmp_path}"])
+    doc = json.loads((tmp_path / "cpu-rollout-probe.json").read_text())
+    assert [r["variant"] for r in doc["rows"]] == ["raw", "library"]
+    assert all(r["train_iters"] == 1 and r["ms_per_step"] > 0 for r in doc["rows"])
