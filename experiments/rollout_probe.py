@@ -60,6 +60,9 @@ def parse_flags(argv: list[str]) -> dict:
         raise SystemExit(f"bad variant(s) {bad or flags['variants']!r} in variants={flags['variants']!r}; "
                          f"choices: all or a comma list of {', '.join(VARIANTS)}")
     flags["variants"] = variants
+    for key, least in (("steps", 1), ("repeats", 1), ("train_iters", 0), ("max_seconds", 0)):
+        if not re.fullmatch(r"\d+", flags[key]) or int(flags[key]) < least:
+            raise SystemExit(f"bad {key}={flags[key]!r}; an integer >= {least}")
     flags["shapes"] = parse_shapes(flags["shapes"] or f"{flags['runs']}x{flags['num_envs']}")
     return flags
 

@@ -15,6 +15,10 @@ def test_bad_flags_name_the_choices():
         rollout_probe.parse_flags(["shapes=12by16"])
     with pytest.raises(SystemExit, match="bad flag 'speed=3'"):
         rollout_probe.parse_flags(["speed=3"])
+    with pytest.raises(SystemExit, match=r"bad steps='0'; an integer >= 1"):
+        rollout_probe.parse_flags(["steps=0"])
+    with pytest.raises(SystemExit, match=r"bad train_iters='x'"):
+        rollout_probe.parse_flags(["train_iters=x"])
     with pytest.raises(SystemExit, match="unknown task"):
         rollout_probe.main(["tasks=ant", "out=/nonexistent"])
 
