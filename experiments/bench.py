@@ -43,6 +43,10 @@ Flags
   matter most first; order=task_outer loops tasks outermost.
 - steps (default 100), repeats (default 3), seed (0).
 - perturb (cholesky mode; 1e-6): the action change of its yardstick row.
+- solver_actions (solver mode; `uniform`): `policy` replays, under every setting, the actions an MMPO
+  policy trained for solver_train_iters (4) iterations took closed-loop from the same reset states
+  (`policy_actions`): the states a learning policy reaches, where MJX's solver needs more iterations
+  than under random actions. A capped solver must keep the task there too.
 - raw_actions (uniform): the raw runner's random actions (raw, train and the split): `uniform` in
   [-1, 1] (issue 6's definition) or `normal`, clip(N(0, 1), -1, 1), the initial policy's actions
   (mean ~0, std 1, StaticConfig.action_bounds "clip"): whether the solver's work per step, and so
@@ -159,6 +163,8 @@ DEFAULTS = {
     "_procs": "0",
     "_index": "0",
     "solver_iterations": "default",
+    "solver_actions": "uniform",
+    "solver_train_iters": "4",
     "out": "benchmarks",
     "tag": "",
     "order": "batch_outer",
@@ -204,6 +210,7 @@ MODES = ("raw", "solver", "cholesky", "train", "brax_ppo", "ours_ppo", "table3_4
 
 RAW_ACTIONS = ("uniform", "normal")
 FLAG_CHOICES = {"async_copies": ("0", "1"), "opaque_copies": ("0", "1"), "raw_actions": RAW_ACTIONS,
+                "solver_actions": ("uniform", "policy"),
                 "cholesky": ("default", *envs.CHOLESKY_CHOICES)}
 """Flags with a fixed set of values; `parse_flags` rejects any other, naming the choices."""
 
@@ -516,13 +523,13 @@ def run_raw(flags, rec):
                       flush=True)
 
 
-def _rollout_q(env, batch, steps, seed, perturb=0.0):
-    """jit rollout of fixed random actions -> (runner: (keys, actions) -> (q [T, B, nq],
-    rewards [T, B]), keys, actions). perturb: every action moves by +perturb (then clipped to
-    [-1, 1]): the same draws, a rounding-sized change."""
-    rng = np.random.default_rng(seed)
-    actions = np.clip(rng.uniform(-1, 1, (steps, batch, env.action_size)) + perturb, -1.0, 1.0)
-    actions = jnp.asarray(actions, jnp.float32)
+def _rollout_q(env, batch, steps, seed, perturb=0.0, actions=None):
+    """jit rollout of fixed actions -> (runner: (keys, actions) -> (q [T, B, nq], rewards [T, B]),
+    keys, actions). actions: [T, B, A] given (e.g. `policy_actions`), else uniform random draws.
+    perturb: every action moves by +perturb (then clipped to [-1, 1]): a rounding-sized change."""
+    if actions is None:
+        actions = np.random.default_rng(seed).uniform(-1, 1, (steps, batch, env.action_size))
+    actions = jnp.asarray(np.clip(np.asarray(actions) + perturb, -1.0, 1.0), jnp.float32)
     keys = jax.random.split(_key(seed), batch)
 
     @jax.jit
@@ -538,12 +545,46 @@ def _rollout_q(env, batch, steps, seed, perturb=0.0):
     return run, keys, actions
 
 
-def _compare_row(env, batch, steps, seed, repeats, base=None, perturb=0.0):
+def policy_actions(task, batch, steps, seed, train_iters):
+    """[steps, batch, A] actions of an MMPO policy (Table 3.4's first point, library defaults, one run
+    of `batch` envs) after `train_iters` training iterations, recorded closed-loop from the reset
+    states the comparison starts from (`_rollout_q`'s keys) with the library's default env: sampled,
+    clipped to [-1, 1], the trained observation statistics frozen. Replayed open-loop under another
+    solver setting, they reach the states a learning policy reaches, where MJX's solver may need more
+    iterations than under random actions (benchmarks/README.md, twenty-fifth session)."""
+    from mmpo_jax import normalization as norm
+    from mmpo_jax.config import default_hparams, default_static
+    from mmpo_jax.networks import gaussian_sample
+    from mmpo_jax.train import make_trainer
+
+    static = default_static("mmpo", task, num_envs=batch, total_steps=int(1e6))
+    env = make_env(task, envs.DEFAULT_LS_ITERATIONS)
+    trainer = make_trainer(static, env)
+    hp = default_hparams("mmpo", eps=0.015, beta=None).as_arrays()
+    state = trainer.init(hp, jax.random.PRNGKey(seed))
+    if train_iters > 0:
+        state = _block(jax.jit(lambda st: trainer.run(st, hp, train_iters)[0])(state))
+    policy, rms = state.algo.policy, state.collector.obs_rms
+
+    @jax.jit
+    def record(keys, key):
+        def body(s, k):
+            obs = norm.rms_normalize(rms, s.obs) if static.normalize_obs else s.obs
+            mean, log_std = trainer.nets.policy(policy, obs)
+            a = jnp.clip(gaussian_sample(k, mean, log_std), -1.0, 1.0)
+            return jax.vmap(env.step)(s, a)[0], a
+
+        return jax.lax.scan(body, jax.vmap(env.reset)(keys), jax.random.split(key, steps))[1]
+
+    return np.asarray(record(jax.random.split(_key(seed), batch), jax.random.PRNGKey(seed + 1)))
+
+
+def _compare_row(env, batch, steps, seed, repeats, base=None, perturb=0.0, actions=None):
     """Roll `env` over the comparison's fixed actions; (row, (q, returns)). Against base = (q, returns)
     of the baseline the row gets max |dq|, max |d return| (absolute and relative), bit_identical and
     the first step where |dq| > 1e-6; the episode limit (1000) exceeds `steps` unless the task's is
     shorter (reacher: 50), whose auto-resets then fall inside the window for both sides alike."""
-    run, keys, actions = _rollout_q(env, batch, steps, seed, perturb)
+    run, keys, actions = _rollout_q(env, batch, steps, seed, perturb, actions)
     t0 = time.perf_counter()
     q, rew = (np.asarray(x) for x in _block(run(keys, actions)))
     first = time.perf_counter() - t0
@@ -578,11 +619,14 @@ def run_solver(flags, rec):
                                              _ints_or_default(flags["ls_iterations"]))
                 if s != (None, None)]
     for task in tasks:
-        base = None
+        base, actions = None, None
+        if flags["solver_actions"] == "policy":
+            actions = policy_actions(task, batch, steps, seed, int(flags["solver_train_iters"]))
         for it, ls in [(None, None)] + variants:
-            row, out = _compare_row(make_env(task, ls, it), batch, steps, seed, repeats, base)
+            row, out = _compare_row(make_env(task, ls, it), batch, steps, seed, repeats, base, actions=actions)
             base = out if base is None else base
-            row.update(task=task, ls_iterations=ls, solver_iterations=it)
+            row.update(task=task, ls_iterations=ls, solver_iterations=it, actions=flags["solver_actions"],
+                       train_iters=int(flags["solver_train_iters"]) if actions is not None else None)
             rec.add(row)
             print(f"{task:26s} {_setting(row):14s} {row['step_latency_ms']:8.3f} ms/step  "
                   f"max|dq| {row['max_abs_dq']:.3g}", flush=True)
@@ -625,12 +669,13 @@ def cholesky_table(rows):
 
 
 def solver_table(rows):
-    lines = ["| task | solver (opt) | ms/step | max abs dq vs brax's | max abs d(return) | bit-identical |",
-             "|---|---|---:|---:|---:|---|"]
+    lines = ["| task | actions | solver (opt) | ms/step | max abs dq vs brax's | max abs d(return) | bit-identical |",
+             "|---|---|---|---:|---:|---:|---|"]
     for r in rows:
         o = r["opt"]
         dret = r.get("max_abs_dreturn")
-        lines.append(f"| {r['task']} | it={o['iterations']} ls={o['ls_iterations']} | "
+        acts = "uniform" if r.get("actions", "uniform") == "uniform" else f"policy ({r['train_iters']} it.)"
+        lines.append(f"| {r['task']} | {acts} | it={o['iterations']} ls={o['ls_iterations']} | "
                      f"{r['step_latency_ms']:.3f} | {r['max_abs_dq']:.3g} | "
                      f"{'' if dret is None else f'{dret:.3g}'} | {r.get('bit_identical', '(baseline)')} |")
     return "\n".join(lines)
