@@ -53,7 +53,7 @@ Flags
   a raw step's time, depends on the action distribution.
 - ls_iterations (default 8, the library's envs.DEFAULT_LS_ITERATIONS), solver_iterations (default:
   brax's): comma lists; `brax` (or `default`) = brax's unchanged setting (e.g. `ls_iterations=brax,8`).
-  Every combination is measured.
+  Every combination is measured. train takes one value of each (its env and its raw peer alike).
 - command_buffers (1): XLA_FLAGS gets mmpo_jax.xla_flags.LOOP_COMMAND_BUFFERS (GPU while loops as
   CUDA-graph conditionals) before JAX starts, as experiments.sweep does; 0 leaves XLA_FLAGS alone.
 - async_copies (1): 0 adds mmpo_jax.xla_flags.NO_ASYNC_COPIES to XLA_FLAGS before JAX starts (XLA
@@ -1076,10 +1076,10 @@ class Budget:
 
 # =========================================================================== train mode
 
-def _single_ls(flags):
-    vals = _ints_or_default(flags["ls_iterations"])
+def _single_ls(flags, key="ls_iterations"):
+    vals = _ints_or_default(flags[key])
     if len(vals) != 1:
-        raise SystemExit("train / brax_ppo / table3_4 take one ls_iterations value (or default)")
+        raise SystemExit(f"train / brax_ppo / table3_4 take one {key} value (or default); got {flags[key]!r}")
     return vals[0]
 
 
@@ -1418,6 +1418,7 @@ def _train_row(flags, static):
             "minibatch_size": static.minibatch_size,
             "sequential_env_steps": static.rollout_length * iterations,
             "ls_iterations": _single_ls(flags), "repeats": int(flags["repeats"]),
+            "solver_iterations": _single_ls(flags, "solver_iterations"),
             "learner_unroll": static.learner_unroll}
 
 
@@ -1431,7 +1432,8 @@ def prepare_train_task(flags, task):
         if task == "point_mass":
             env = envs.make(task, episode_length=static.episode_length)
         else:
-            env = envs.make(task, episode_length=static.episode_length, ls_iterations=row["ls_iterations"])
+            env = envs.make(task, episode_length=static.episode_length, ls_iterations=row["ls_iterations"],
+                            solver_iterations=row["solver_iterations"])  # None: brax's
         row["opt"] = _opt(env)
         hps = run_hparams(static.algo, row["runs"])
         prep = {"env": env, "task": task,

@@ -19,8 +19,8 @@ B="python3 -m experiments.bench"
 t() { echo "== $1 t=$(( $(date +%s) - T0 ))" | tee -a .t34/gpu.txt; }
 case ",$1," in *,raw,*) t RAW; timeout -k 5 $RAW_S $B raw procs=7 tasks=$RAW_TASKS batches=${RAW_BATCHES:-1,4096} steps=50 repeats=2 out=$R/raw max_seconds=$(( $RAW_S - 35 )) hard_seconds=$(( $RAW_S - 10 )) 2>&1 | tee $R/raw.log | grep -E "steps/s|ERROR|skipping|wrote"; finish;; esac
 TASKS7=inverted_pendulum,inverted_double_pendulum,reacher,swimmer,hopper,walker2d,halfcheetah
-# one MMPO train-mode phase: train_phase LABEL LIMIT_S MARGIN_S OUT_DIR LOG_NAME FLAG...
-train_phase() { local label=$1 limit=$2 margin=$3 out=$4 log=$5; shift 5; t $label; timeout -k 5 $limit $B train algo=mmpo runs=12 num_envs=16 iterations=${TRAIN_ITERS:-8} inner=0 "$@" max_seconds=$(( limit - margin )) hard_seconds=$(( limit - 10 )) out=$R/$out 2>&1 | tee $R/$log.log | grep -v -i warn | tail -12; finish; }
+# one MMPO train-mode phase: train_phase LABEL LIMIT_S MARGIN_S OUT_DIR LOG_NAME FLAG... (TRAIN_EXTRA: more bench flags, e.g. solver_iterations=1)
+train_phase() { local label=$1 limit=$2 margin=$3 out=$4 log=$5; shift 5; t $label; timeout -k 5 $limit $B train algo=mmpo runs=12 num_envs=16 iterations=${TRAIN_ITERS:-8} inner=0 "$@" ${TRAIN_EXTRA:-} max_seconds=$(( limit - margin )) hard_seconds=$(( limit - 10 )) out=$R/$out 2>&1 | tee $R/$log.log | grep -v -i warn | tail -12; finish; }
 case ",$1," in *,t34,*) t T34; JAX_COMPILATION_CACHE_DIR=$PWD/.t34/jax-cache timeout -k 5 $(( $2 + 40 )) $B table3_4 tasks=${T34_TASKS:-all} presets=$PRESETS concurrency=7 concurrency_after=14 mps=1 num_envs=$T34_ENVS seeds=6 total_steps=1e6 runs_dir=.t34/runs max_seconds=$2 hard_seconds=$(( $2 + 30 )) out=.t34/bench 2>&1 | tee -a .t34/t34-$(date +%s).log | grep -E "table3_4|wrote|Error"; finish t34;; esac
 case ",$1," in *,train,*) train_phase TRAIN $TRAIN_S 40 thr train procs=7 tasks=${TRAIN_TASKS:-$TASKS7} repeats=$TRAIN_REPEATS split=${SPLIT:-1} profile=${PROFILE:-1};; esac
 # envs per run at a fixed batch of 192 (runs = 192 / N) and a fixed TRAIN_SEQ (default 1024) sequential env steps per timed call

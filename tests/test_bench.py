@@ -471,3 +471,15 @@ def test_solver_mode_replays_trained_policy_actions(tmp_path):
     assert [r["actions"] for r in rows] == ["policy", "policy"]
     assert rows[1]["opt"]["ls_iterations"] == 8 and "max_abs_dq" in rows[1]
     assert "policy (0 it.)" in next(tmp_path.glob("*.md")).read_text()
+
+
+def test_train_rows_take_one_solver_iterations_value():
+    """train's env (and so its raw peer) gets `solver_iterations`; a list is an error naming it."""
+    _, flags = bench.parse_flags(["train", "solver_iterations=2", "tasks=inverted_pendulum"])
+    static = bench.train_static(flags, "inverted_pendulum")
+    assert bench._train_row(flags, static)["solver_iterations"] == 2
+    _, flags = bench.parse_flags(["train"])
+    assert bench._train_row(flags, bench.train_static(flags, "inverted_pendulum"))["solver_iterations"] is None
+    _, flags = bench.parse_flags(["train", "solver_iterations=1,2"])
+    with pytest.raises(SystemExit, match="one solver_iterations value.*'1,2'"):
+        bench._train_row(flags, bench.train_static(flags, "inverted_pendulum"))
