@@ -618,6 +618,8 @@ def run_solver(flags, rec):
     variants = [s for s in itertools.product(_ints_or_default(flags["solver_iterations"]),
                                              _ints_or_default(flags["ls_iterations"]))
                 if s != (None, None)]
+    if not flags["solver_train_iters"].isdigit():
+        raise SystemExit(f"bad solver_train_iters={flags['solver_train_iters']!r}; an integer >= 0")
     for task in tasks:
         base, actions = None, None
         if flags["solver_actions"] == "policy":
