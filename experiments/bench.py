@@ -310,19 +310,22 @@ def random_actions(key, shape, kind: str = "uniform"):
     return jax.random.uniform(key, shape, minval=-1.0, maxval=1.0)
 
 
-def make_raw_runner(env, batch, steps):
-    """jit((state, key) -> (state, reward sum)): scan `steps` vmapped steps with random actions."""
+def make_raw_runner(env, batch, steps, actions=None, donate=True):
+    """jit((state, key) -> (state, reward sum)): scan `steps` vmapped steps with random actions of
+    kind `actions` (None: the raw_actions flag's). donate: the input state's buffers are reused (the
+    caller threads the state through its calls)."""
     step = jax.vmap(env.step)
 
     def body(state, key):
-        state, res = step(state, random_actions(key, (batch, env.action_size), _RAW_ACTIONS))
+        kind = actions or _RAW_ACTIONS  # read at trace time
+        state, res = step(state, random_actions(key, (batch, env.action_size), kind))
         return state, res.reward
 
     def run(state, key):
         state, rewards = jax.lax.scan(body, state, jax.random.split(key, steps))
         return state, jnp.sum(rewards)
 
-    return jax.jit(run, donate_argnums=0)
+    return jax.jit(run, donate_argnums=0 if donate else ())
 
 
 _RESET_CACHE = {}
@@ -1078,7 +1081,7 @@ class Budget:
 
 # =========================================================================== train mode
 
-def _single_ls(flags, key="ls_iterations"):
+def _one_setting(flags, key="ls_iterations"):
     vals = _ints_or_default(flags[key])
     if len(vals) != 1:
         raise SystemExit(f"train / brax_ppo / table3_4 take one {key} value (or default); got {flags[key]!r}")
@@ -1419,8 +1422,8 @@ def _train_row(flags, static):
             "rollout_length": static.rollout_length, "epochs": static.epochs,
             "minibatch_size": static.minibatch_size,
             "sequential_env_steps": static.rollout_length * iterations,
-            "ls_iterations": _single_ls(flags), "repeats": int(flags["repeats"]),
-            "solver_iterations": _single_ls(flags, "solver_iterations"),
+            "ls_iterations": _one_setting(flags), "repeats": int(flags["repeats"]),
+            "solver_iterations": _one_setting(flags, "solver_iterations"),
             "learner_unroll": static.learner_unroll}
 
 
@@ -1695,7 +1698,7 @@ def bench_brax_ppo(flags, task, own_solver=False):
     cfg = brax_ppo_config(flags)
     row = {"config": dict(cfg), "num_envs": cfg["num_envs"],
            "shim_installed": ensure_device_put_replicated()}
-    ls = None if own_solver else _single_ls(flags)
+    ls = None if own_solver else _one_setting(flags)
     calls = []
     try:
         with warnings.catch_warnings():
@@ -1740,7 +1743,7 @@ def bench_brax_ppo(flags, task, own_solver=False):
 
 def bench_ours_ppo(flags, task):
     static = ours_ppo_static(flags, task)
-    ls = _single_ls(flags)
+    ls = _one_setting(flags)
     row = {"num_envs": static.num_envs, "steps_per_iter": static.steps_per_iter,
            "minibatch_size": static.minibatch_size, "epochs": static.epochs,
            "iterations": int(flags["ppo_iterations"]), "normalize_obs": static.normalize_obs,

@@ -105,6 +105,7 @@ def _scan_policy(env, nets, steps: int, norm_level: bool, clip: bool, policy_act
     import jax
     import jax.numpy as jnp
 
+    from experiments import bench
     from mmpo_jax import normalization as norm
     from mmpo_jax.envs import batched_step
     from mmpo_jax.networks import gaussian_sample
@@ -122,7 +123,7 @@ def _scan_policy(env, nets, steps: int, norm_level: bool, clip: bool, policy_act
                 mean, log_std = nets.policy(policy, obs)
                 action = env_action(gaussian_sample(k, mean, log_std), clip)
             else:
-                action = jax.random.uniform(k, (obs.shape[0], env.action_size), minval=-1.0, maxval=1.0)
+                action = bench.random_actions(k, (obs.shape[0], env.action_size), "uniform")
             env_state, res = env_step(c.env, action)
             if not norm_level:
                 return c.replace(env=env_state), res.reward
@@ -198,7 +199,8 @@ def build_programs(task: str, runs: int, num_envs: int, steps: int, variants, tr
         t0 = time.perf_counter()
         if v in ("raw", "raw_normal"):
             flat = bench.flat_env_states(states.replace(collector=collectors))
-            fn = _raw_runner(env, runs * num_envs, steps, "uniform" if v == "raw" else "normal")
+            fn = bench.make_raw_runner(env, runs * num_envs, steps, "uniform" if v == "raw" else "normal",
+                                       donate=False)  # every call starts from the same states
             args = (flat, bench._key(1))
         elif v == "policy_flat":
             fn = _scan_policy_flat(env, trainer.nets, runs, steps, static.clip_actions)
@@ -217,26 +219,6 @@ def build_programs(task: str, runs: int, num_envs: int, steps: int, variants, tr
             args = args_runs
         compiled = fn.lower(*args).compile()
         yield v, {"compiled": compiled, "args": args, "compile_s": time.perf_counter() - t0}
-
-
-def _raw_runner(env, batch: int, steps: int, actions: str):
-    """jit((state [batch], key) -> (state, reward sum)), random actions of kind `actions`."""
-    import jax
-    import jax.numpy as jnp
-
-    from experiments import bench
-
-    step = jax.vmap(env.step)
-
-    def body(state, key):
-        state, res = step(state, bench.random_actions(key, (batch, env.action_size), actions))
-        return state, res.reward
-
-    def run(state, key):
-        state, rewards = jax.lax.scan(body, state, jax.random.split(key, steps))
-        return state, jnp.sum(rewards)
-
-    return jax.jit(run)
 
 
 def time_program(prog: dict, repeats: int) -> float:
