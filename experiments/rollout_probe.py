@@ -181,7 +181,7 @@ def build_programs(task: str, runs: int, num_envs: int, steps: int, variants, tr
     from mmpo_jax.train import make_trainer
 
     static = default_static("mmpo", task, num_envs=num_envs, total_steps=int(1e6))
-    env = envs.make(task, episode_length=static.episode_length)
+    env = envs.for_static(static)
     hps = bench.run_hparams("mmpo", runs)
     trainer = make_trainer(static, env)
     states = bench._init_states(trainer, hps)

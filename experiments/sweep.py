@@ -48,7 +48,7 @@ INT_STATIC = ("num_envs", "steps_per_iter", "epochs", "minibatch_size", "total_s
 BOOL_STATIC = ("normalize_obs", "scale_reward", "anneal")
 CHOICE_STATIC = {"mmpo_update": ("sequential", "simultaneous"), "divergence": ("kl", "alpha"),
                  "action_bounds": config.ACTION_BOUNDS}
-STATIC_KEYS = INT_STATIC + BOOL_STATIC + tuple(CHOICE_STATIC) + ("hidden", "episode_length")
+STATIC_KEYS = INT_STATIC + BOOL_STATIC + tuple(CHOICE_STATIC) + ("hidden", "episode_length", "solver_iterations")
 ALL_KEYS = tuple(GENERAL_KEYS) + STATIC_KEYS + HPARAM_NAMES
 # keys that do not change results: allowed to differ when a run directory is resumed
 NON_IDENTITY = ("out", "name", "checkpoint_every", "progress", "devices", "distributed")
@@ -157,7 +157,7 @@ def _parse_static(key: str, s: str) -> Any:
         if not widths or min(widths) <= 0:
             raise UsageError(f"hidden={s!r} is out of range; widths must be positive, e.g. 64x64")
         return list(widths)
-    if key == "episode_length":
+    if key in ("episode_length", "solver_iterations"):
         return None if s.lower() in ("none", "default") else _parse_int(key, s)
     raise AssertionError(key)
 

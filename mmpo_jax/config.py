@@ -29,7 +29,7 @@ class ConfigError(ValueError):
 
 ACTION_BOUNDS = ("clip", "simulator")
 # StaticConfig fields added after runs were first checkpointed, with the value those runs implicitly had.
-ADDED_FIELDS = {"action_bounds": "clip", "learner_unroll": 1}
+ADDED_FIELDS = {"action_bounds": "clip", "learner_unroll": 1, "solver_iterations": None}
 
 
 @dataclasses.dataclass(frozen=True)
@@ -61,6 +61,8 @@ class StaticConfig:
       eval_episodes: final-score episodes per seed (SPEC section 9: 20).
       learner_unroll: minibatch steps per iteration of the learner's `lax.scan` (its `unroll`): a
         GPU lever against per-iteration loop overhead; the arithmetic is the same for every value.
+      solver_iterations: MJX's constraint-solver iteration cap (`envs.make`'s `solver_iterations`;
+        None: brax's value for the task). Not allowed for the toy task, which has no solver.
     """
 
     algo: str = "mmpo"
@@ -84,6 +86,7 @@ class StaticConfig:
     eval_episodes: int = 20
     action_bounds: str = "clip"
     learner_unroll: int = 1
+    solver_iterations: int | None = None
 
     @property
     def clip_actions(self) -> bool:
@@ -250,6 +253,13 @@ def validate_static(cfg: StaticConfig) -> None:
         raise ConfigError(f"action_bounds={cfg.action_bounds!r}; valid choices: {', '.join(ACTION_BOUNDS)}")
     if not isinstance(cfg.learner_unroll, int) or cfg.learner_unroll < 1:
         raise ConfigError(f"learner_unroll={cfg.learner_unroll!r}; valid choices: an integer >= 1")
+    if cfg.solver_iterations is not None:
+        if not isinstance(cfg.solver_iterations, int) or cfg.solver_iterations < 1:
+            raise ConfigError(f"solver_iterations={cfg.solver_iterations!r}; valid choices: an integer >= 1 "
+                              "or None (brax's value)")
+        if cfg.task in envs.TOY_NAMES:
+            raise ConfigError(f"solver_iterations={cfg.solver_iterations} is not valid for task {cfg.task!r}, "
+                              f"which has no physics solver; valid choices: None, or a task of {', '.join(envs.NAMES)}")
     if cfg.mmpo_update not in ("sequential", "simultaneous"):
         raise ConfigError(f"mmpo_update={cfg.mmpo_update!r}; valid choices: sequential, simultaneous")
     if cfg.divergence not in ("kl", "alpha"):

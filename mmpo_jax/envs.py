@@ -375,6 +375,12 @@ def resolve_cholesky(name: str, cholesky: str | None = None) -> str:
     return cholesky
 
 
+def for_static(static) -> Env:
+    """The env a `config.StaticConfig` trains and is evaluated on: its task, time limit
+    (`episode_length`) and MJX solver iteration cap (`solver_iterations`; None: brax's)."""
+    return make(static.task, episode_length=static.episode_length, solver_iterations=static.solver_iterations)
+
+
 def make(
     name: str,
     episode_length: int | None = None,

@@ -40,7 +40,7 @@ def run_episodes(env, act: Callable, key: jax.Array, num: int, clip_actions: boo
 
 def make_evaluate(static: StaticConfig, env=None, nets: Networks | None = None) -> Callable:
     """evaluate(train_state, key) -> {"sampled_return", "mean_action_return"} (means over episodes)."""
-    env = env if env is not None else envs.make(static.task, episode_length=static.episode_length)
+    env = env if env is not None else envs.for_static(static)
     nets = nets if nets is not None else make_networks(env.observation_size, env.action_size, static.hidden)
     n = static.eval_episodes
 
@@ -63,7 +63,7 @@ def make_evaluate(static: StaticConfig, env=None, nets: Networks | None = None) 
 
 def make_random_baseline(static: StaticConfig, env=None) -> Callable:
     """random_return(key) -> mean raw return of `eval_episodes` uniform-random-action episodes."""
-    env = env if env is not None else envs.make(static.task, episode_length=static.episode_length)
+    env = env if env is not None else envs.for_static(static)
 
     def random_return(key: jax.Array) -> jax.Array:
         def act(obs, k):

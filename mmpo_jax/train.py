@@ -96,7 +96,7 @@ def _freeze_if_diverged(diverged: jax.Array, last_finite: base.AlgoState, new: b
 def make_trainer(static: StaticConfig, env=None, algorithm: base.Algorithm | None = None) -> Trainer:
     """Pure init/run functions for one run of `static` (vmap them over seeds and Hyperparams)."""
     validate_static(static)
-    env = env if env is not None else envs.make(static.task, episode_length=static.episode_length)
+    env = env if env is not None else envs.for_static(static)
     nets = make_networks(env.observation_size, env.action_size, static.hidden)
     algorithm = algorithm if algorithm is not None else get_algorithm(static, nets)
     n_iter = static.num_iterations

@@ -221,6 +221,24 @@ def test_solver_options_passthrough():
         envs.make("point_mass", ls_iterations=4)
 
 
+def test_static_solver_iterations_reach_the_trained_env_and_the_checkpoint_identity():
+    """StaticConfig.solver_iterations (sweep key solver_iterations=K) caps MJX's solver of the env
+    that make_trainer builds; None keeps brax's value and the identity of older checkpoints."""
+    from mmpo_jax.config import ConfigError, StaticConfig
+    from mmpo_jax.train import make_trainer
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        capped = make_trainer(StaticConfig(task="hopper", solver_iterations=2)).env
+        default = envs.for_static(StaticConfig(task="hopper"))
+    assert (capped.sys.opt.iterations, capped.sys.opt.ls_iterations) == (2, envs.DEFAULT_LS_ITERATIONS)
+    assert default.sys.opt.iterations == 4  # brax's hopper
+    assert "solver_iterations" not in StaticConfig(task="hopper").identity()
+    assert StaticConfig(task="hopper", solver_iterations=2).identity()["solver_iterations"] == 2
+    with pytest.raises(ConfigError, match="solver_iterations=0; valid choices: an integer >= 1"):
+        make_trainer(StaticConfig(task="hopper", solver_iterations=0))
+
+
 @pytest.mark.slow
 def test_default_line_search_keeps_the_task():
     """ls_iterations=8 (our default) vs brax's 50: the same 200 random actions from the same keys

@@ -110,6 +110,8 @@ BAD = [
     (["minibatch_size=100"], "minibatch_size=100 does not divide"),
     (["alpha=1"], "alpha is not a hyperparameter of mmpo"),
     (["mmpo_update=both"], "valid choices: sequential, simultaneous"),
+    (["solver_iterations=0"], "solver_iterations='0' is out of range"),
+    (["solver_iterations=2"], "no physics solver"),
     (["eps"], "not key=value"),
     (["eps=0.1", "eps=0.2"], "given twice"),
 ]
