@@ -956,15 +956,25 @@ def gpu_turn():
     return _TURN if _TURN is not None else contextlib.nullcontext()
 
 
+CHILD_MARGIN_S = 8.0
+"""procs=K: a child's hard_seconds is the parent's less this, and the parent stops waiting for the
+children half of it before its own watchdog: the parent then still merges what the children
+finished (its watchdog used to fire together with theirs, and the merged file lost every row)."""
+
+
 def child_words(mode, argv, group, out, sync, k, index):
-    keep = [w for w in argv[1:] if w.partition("=")[0] not in ("tasks", "out", "procs", "tag")]
+    keep = [w for w in argv[1:] if w.partition("=")[0] not in ("tasks", "out", "procs", "tag", "hard_seconds")]
+    hard = dict(w.partition("=")[::2] for w in argv[1:]).get("hard_seconds", "0")
+    child_hard = max(float(hard) - CHILD_MARGIN_S, 1.0) if float(hard) > 0 else 0
     return [sys.executable, "-m", "experiments.bench", mode, *keep, f"tasks={','.join(group)}",
-            f"out={out}", "procs=1", f"_sync={sync}", f"_procs={k}", f"_index={index}"]
+            f"out={out}", "procs=1", f"hard_seconds={child_hard:g}", f"_sync={sync}", f"_procs={k}",
+            f"_index={index}"]
 
 
 def run_children(mode, flags, argv):
     """procs=K: the tasks split over K children (`tasks[i::K]`), started together, waited for (hard
-    limit: hard_seconds, else max_seconds + 120 s, else none); returns [(group, out dir, returncode)]."""
+    limit: hard_seconds less CHILD_MARGIN_S / 2, else max_seconds + 120 s, else none); returns
+    [(group, out dir, returncode)]."""
     import subprocess
     import tempfile
 
@@ -980,7 +990,8 @@ def run_children(mode, flags, argv):
         log = open(os.path.join(sync, f"w{i}.log"), "w")
         cmd = child_words(mode, argv, group, out, sync, k, i)
         procs.append((group, out, subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, env=env), log))
-    hard = float(flags["hard_seconds"]) or (float(flags["max_seconds"]) + 120 if float(flags["max_seconds"]) else 0)
+    hard = float(flags["hard_seconds"])
+    hard = hard - CHILD_MARGIN_S / 2 if hard else (float(flags["max_seconds"]) + 120 if float(flags["max_seconds"]) else 0)
     t0, done = time.time(), []
     for group, out, proc, log in procs:
         try:

@@ -150,6 +150,18 @@ def test_procs_train_children_print_and_merge_their_rows(tmp_path):
     assert all("Traceback" not in log and "train point_mass" in log for log in logs)
 
 
+def test_procs_children_end_before_the_parent_so_it_can_merge():
+    """A child's hard_seconds is the parent's less CHILD_MARGIN_S (given once): a call cut by it
+    still merges the rows its children finished (H200, 2026-12-20: parent and children used to
+    stop together at 210 s, and the merged file held none of the finished IP row)."""
+    words = ["train", "tasks=a,b", "hard_seconds=210", "max_seconds=180", "procs=2"]
+    child = bench.child_words("train", words, ["a"], "/o", "/s", 2, 0)
+    assert [w for w in child if w.startswith("hard_seconds=")] == [f"hard_seconds={210 - bench.CHILD_MARGIN_S:g}"]
+    assert "max_seconds=180" in child and "tasks=a" in child and "procs=1" in child
+    free = bench.child_words("train", ["train", "tasks=a,b", "procs=2"], ["b"], "/o", "/s", 2, 1)
+    assert "hard_seconds=0" in free
+
+
 def test_table3_4_mode_runs_a_sweep_and_keeps_its_row_when_rechecked(tmp_path):
     """table3_4 end to end on the toy (a sweep subprocess per task): wall, compile and run times are
     recorded; a second call on the same runs_dir finds the work done and keeps the first call's
