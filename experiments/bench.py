@@ -52,7 +52,8 @@ Flags
   (mean ~0, std 1, StaticConfig.action_bounds "clip"): whether the solver's work per step, and so
   a raw step's time, depends on the action distribution.
 - ls_iterations (default 8, the library's envs.DEFAULT_LS_ITERATIONS), solver_iterations (default:
-  brax's): comma lists; `brax` (or `default`) = brax's unchanged setting (e.g. `ls_iterations=brax,8`).
+  the library's, envs.DEFAULT_SOLVER_ITERATIONS where a task has one, else brax's): comma lists;
+  `brax` = brax's unchanged setting, `default` the library's (e.g. `solver_iterations=brax,default,1`).
   Every combination is measured. train takes one value of each (its env and its raw peer alike).
 - command_buffers (1): XLA_FLAGS gets mmpo_jax.xla_flags.LOOP_COMMAND_BUFFERS (GPU while loops as
   CUDA-graph conditionals) before JAX starts, as experiments.sweep does; 0 leaves XLA_FLAGS alone.
@@ -232,9 +233,12 @@ def parse_flags(argv):
     return mode, flags
 
 
-def _ints_or_default(text):
-    """'8,brax' -> [8, None]: None (also spelt `default`) keeps brax's own solver setting."""
-    return [None if v in ("default", "brax") else int(v) for v in text.split(",") if v]
+def _ints_or_default(text, key="ls_iterations"):
+    """'8,brax' -> [8, None]: None keeps brax's own solver setting. `default` is the library's:
+    None for ls_iterations (whose flag default is already the library's 8), "default" for
+    solver_iterations (envs.make's per-task DEFAULT_SOLVER_ITERATIONS, else brax's)."""
+    lib = "default" if key == "solver_iterations" else None
+    return [None if v == "brax" else lib if v == "default" else int(v) for v in text.split(",") if v]
 
 
 def task_list(text):
@@ -265,7 +269,7 @@ def environment_info():
     }
 
 
-def make_env(task, ls_iterations=None, solver_iterations=None, disable="none", cholesky=None):
+def make_env(task, ls_iterations=None, solver_iterations="default", disable="none", cholesky=None):
     """envs.make with solver options; `disable` ('none' or '+'-joined MJX DisableBit names, e.g.
     'contact' or 'constraint') switches physics parts off: a diagnostic of where a step's time goes,
     not the task any more. cholesky: None = envs.make's default."""
@@ -440,7 +444,7 @@ class Recorder:
 def _setting(row):
     ls = row["ls_iterations"] if row["ls_iterations"] is not None else "brax"
     it = row["solver_iterations"] if row["solver_iterations"] is not None else "brax"
-    text = f"it={it} ls={ls}" if it != "brax" else f"ls={ls}"
+    text = f"it={it} ls={ls}" if it != "default" else f"ls={ls}"  # default: envs.make's per-task cap
     off = row.get("disable", "none")
     return text if off == "none" else f"{text} -{off}"
 
@@ -465,7 +469,7 @@ def raw_table(rows):
 def run_raw(flags, rec):
     tasks = task_list(flags["tasks"])
     batches = [int(b) for b in flags["batches"].split(",")]
-    settings = list(itertools.product(_ints_or_default(flags["solver_iterations"]),
+    settings = list(itertools.product(_ints_or_default(flags["solver_iterations"], "solver_iterations"),
                                       _ints_or_default(flags["ls_iterations"]),
                                       [d for d in flags["disable"].split(",") if d]))
     steps, repeats, seed = int(flags["steps"]), int(flags["repeats"]), int(flags["seed"])
@@ -618,7 +622,7 @@ def run_solver(flags, rec):
     tasks = task_list(flags["tasks"])
     batch, steps, seed = int(flags["batch"]), int(flags["steps"]), int(flags["seed"])
     repeats = int(flags["repeats"])
-    variants = [s for s in itertools.product(_ints_or_default(flags["solver_iterations"]),
+    variants = [s for s in itertools.product(_ints_or_default(flags["solver_iterations"], "solver_iterations"),
                                              _ints_or_default(flags["ls_iterations"]))
                 if s != (None, None)]
     if not flags["solver_train_iters"].isdigit():
@@ -1093,7 +1097,7 @@ class Budget:
 # =========================================================================== train mode
 
 def _one_setting(flags, key="ls_iterations"):
-    vals = _ints_or_default(flags[key])
+    vals = _ints_or_default(flags[key], key)
     if len(vals) != 1:
         raise SystemExit(f"train / brax_ppo / table3_4 take one {key} value (or default); got {flags[key]!r}")
     return vals[0]

@@ -81,8 +81,9 @@ def _newer(entry, old):
 
 
 def _raw_default(row) -> bool:
-    """A raw row at the library's defaults: envs' line search, brax's solver iterations, nothing off."""
-    from_default = row.get("solver_iterations") is None and row.get("disable", "none") == "none"
+    """A raw row at the library's defaults: envs' line search and solver iterations, nothing off
+    ("default"; None in files written before envs.DEFAULT_SOLVER_ITERATIONS, when brax's was it)."""
+    from_default = row.get("solver_iterations") in (None, "default") and row.get("disable", "none") == "none"
     return from_default and row.get("ls_iterations") in (8, None) and "error" not in row
 
 

@@ -228,9 +228,16 @@ def env_identity(env) -> dict:
     (`envs.make`'s `cholesky`; rounding-level differences, but a resumed run must end where the
     uninterrupted one would). Stored only when it is not "jax", the choice of every run before
     envs.DEFAULT_CHOLESKY, so those checkpoints still resume under MMPO_JAX_CHOLESKY=jax and, under
-    another choice, refuse with an error naming `cholesky`."""
+    another choice, refuse with an error naming `cholesky`. Likewise MJX's solver iteration cap
+    (`envs.DEFAULT_SOLVER_ITERATIONS`, or the sweep key solver_iterations) when it is not brax's:
+    IP, Reacher and Swimmer checkpoints written at brax's value before the caps existed refuse to
+    resume under them, with an error naming `solver_iterations` (their physics differ)."""
     choice = getattr(env, "cholesky", "jax")
-    return {} if choice == "jax" else {"cholesky": choice}
+    out = {} if choice == "jax" else {"cholesky": choice}
+    brax_iterations = getattr(env, "brax_solver_iterations", None)
+    if brax_iterations is not None and int(env.sys.opt.iterations) != brax_iterations:
+        out["solver_iterations"] = int(env.sys.opt.iterations)
+    return out
 
 
 def run_job(spec: SweepSpec, task: str, group, runs: range, ck_dir: str, progress: Progress, stop: dict,

@@ -25,8 +25,10 @@ Conventions (SPEC sections 7 and 8):
   brax's reward (forward x-velocity - 1e-4 |a|^2) and observation (qpos[2:], qvel: 8 numbers).
 - Solver options: `make(name, solver_iterations=k, ls_iterations=m)` replace the MJX model's
   `opt.iterations` / `opt.ls_iterations`; None leaves brax's setting unchanged (brax's MJX models
-  keep MuJoCo's `ls_iterations=50`, the XML's `solver_maxls` never reaches MJX). The default is
-  `ls_iterations=DEFAULT_LS_ITERATIONS` (8): same trajectories, a fraction of the step latency.
+  keep MuJoCo's `ls_iterations=50`, the XML's `solver_maxls` never reaches MJX). The defaults are
+  `ls_iterations=DEFAULT_LS_ITERATIONS` (8): same trajectories, a fraction of the step latency;
+  and DEFAULT_SOLVER_ITERATIONS's caps on IP (1), Reacher and Swimmer (2), which stop the batch
+  waiting for the few envs a trained policy drives into joint limits.
 - MJX's dense Cholesky factor and solves (`cholesky=`): `mmpo_jax.small_linalg`'s unrolled
   elementwise version ("unrolled") or jax.scipy.linalg's ("jax": LAPACK on CPU, cuSOLVER / cuBLAS
   batched calls on GPU). `DEFAULT_CHOLESKY` picks per task from GPU measurements ("unrolled" on six
@@ -243,7 +245,9 @@ def batched_step(env: "Env"):
 
 
 def _set_solver_options(brax_env, solver_iterations, ls_iterations):
-    """Replace the MJX model's opt.iterations / opt.ls_iterations (None keeps brax's value)."""
+    """Replace the MJX model's opt.iterations / opt.ls_iterations (None keeps brax's value).
+    Returns brax's own opt.iterations (what a checkpoint's env identity is compared against)."""
+    brax_iterations = int(brax_env.sys.opt.iterations)
     changes = {}
     if solver_iterations is not None:
         changes["iterations"] = int(solver_iterations)
@@ -252,15 +256,17 @@ def _set_solver_options(brax_env, solver_iterations, ls_iterations):
     if changes:
         sys = brax_env.sys
         brax_env.sys = sys.replace(opt=sys.opt.replace(**changes))
+    return brax_iterations
 
 
 class BraxEnv(Env):
     """A brax PipelineEnv (MJX backend) with our own time limit and fresh-key auto-reset."""
 
-    def __init__(self, name, brax_env, episode_length, cholesky="jax"):
+    def __init__(self, name, brax_env, episode_length, cholesky="jax", brax_solver_iterations=None):
         self.name = name
         self.brax_env = brax_env
         self.cholesky = cholesky
+        self.brax_solver_iterations = brax_solver_iterations  # brax's opt.iterations before `make`'s cap
         self.episode_length = int(episode_length)
         self.action_size = int(brax_env.action_size)
         # eval_shape: brax's observation_size runs an eager (slow, un-jitted) MJX reset.
@@ -346,6 +352,21 @@ DEFAULT_LS_ITERATIONS = 8
 an H200 stepped hopper at batch 4096 3.3x faster (`benchmarks/`)."""
 
 
+DEFAULT_SOLVER_ITERATIONS = {"inverted_pendulum": 1, "reacher": 2, "swimmer": 2}
+"""MJX constraint-solver iterations `make` caps these tasks at unless told otherwise (the other four
+keep brax's: hopper and walker2d 4, halfcheetah and inverted_double_pendulum brax's own). brax
+gives IP and Reacher 100 and Swimmer 8. MJX's batched solver loop runs until the slowest env of
+the batch converges, and trained policies drive a few envs into joint limits where it takes 2-5
+iterations; the caps remove that wait. Measured (`benchmarks/README.md`, twenty-sixth session):
+- an H200 at 48 runs x 4 envs, training vs raw stepping: IP 0.76 -> 0.90, Reacher 0.84 -> 0.88,
+  Swimmer 0.82 -> 0.94 (issue 6's ratio);
+- CPU, Table 3.4 at 12 runs x 1e6 steps: Reacher at 2 (and IP at 2) trained bit-identically to
+  brax's setting. IP at 1 moves fixed-action trajectories by at most 4.1e-5 in q over 500 steps
+  of a trained policy's actions; Swimmer at 2 by 0.065, inside the 0.116 that a 1e-6 change of
+  the actions gives this chaotic task; neither changed the final returns beyond their seed spread.
+`make(name, solver_iterations=None)` keeps brax's value."""
+
+
 CHOLESKY_CHOICES = ("jax", "unrolled")
 CHOLESKY_ENV_VAR = "MMPO_JAX_CHOLESKY"
 """When set, $MMPO_JAX_CHOLESKY (one of CHOLESKY_CHOICES) replaces `DEFAULT_CHOLESKY` for every task
@@ -377,14 +398,16 @@ def resolve_cholesky(name: str, cholesky: str | None = None) -> str:
 
 def for_static(static) -> Env:
     """The env a `config.StaticConfig` trains and is evaluated on: its task, time limit
-    (`episode_length`) and MJX solver iteration cap (`solver_iterations`; None: brax's)."""
-    return make(static.task, episode_length=static.episode_length, solver_iterations=static.solver_iterations)
+    (`episode_length`) and MJX solver iteration cap (`solver_iterations`; None: `make`'s default,
+    DEFAULT_SOLVER_ITERATIONS or brax's)."""
+    solver = "default" if static.solver_iterations is None else static.solver_iterations
+    return make(static.task, episode_length=static.episode_length, solver_iterations=solver)
 
 
 def make(
     name: str,
     episode_length: int | None = None,
-    solver_iterations: int | None = None,
+    solver_iterations: int | str | None = "default",
     ls_iterations: int | None = DEFAULT_LS_ITERATIONS,
     cholesky: str | None = None,
     **options,
@@ -393,8 +416,9 @@ def make(
 
     episode_length: time limit (default: 50 for reacher and point_mass, 1000 otherwise).
     solver_iterations / ls_iterations: MJX `opt.iterations` / `opt.ls_iterations`; None keeps
-      brax's value (brax: ls_iterations=50), the default ls_iterations is DEFAULT_LS_ITERATIONS (8).
-      Setting either for the toy is an error.
+      brax's value (brax: ls_iterations=50). The defaults: solver_iterations "default" is
+      DEFAULT_SOLVER_ITERATIONS[name] where the task has one, else brax's; ls_iterations is
+      DEFAULT_LS_ITERATIONS (8). Setting either for the toy is an error.
     cholesky: where MJX's dense Cholesky factor / solves come from: "jax" (jax.scipy.linalg: LAPACK
       on CPU, cuSOLVER / cuBLAS batched calls on GPU) or "unrolled" (`mmpo_jax.small_linalg`: the
       same factorisation as fused elementwise arithmetic); None: $MMPO_JAX_CHOLESKY, else
@@ -408,6 +432,14 @@ def make(
     if length < 1:
         raise ValueError(f"episode_length must be >= 1, got {length}")
     cholesky = resolve_cholesky(name, cholesky)
+    if isinstance(solver_iterations, str):
+        if solver_iterations != "default":
+            raise ValueError(f"solver_iterations={solver_iterations!r}; valid choices: 'default', None "
+                             "(brax's value) or an integer >= 1")
+        solver_iterations = DEFAULT_SOLVER_ITERATIONS.get(name)
+    elif solver_iterations is not None and (int(solver_iterations) != solver_iterations or solver_iterations < 1):
+        raise ValueError(f"solver_iterations={solver_iterations!r}; valid choices: 'default', None "
+                         "(brax's value) or an integer >= 1")
     if name == "point_mass":
         if solver_iterations is not None or ls_iterations not in (None, DEFAULT_LS_ITERATIONS):
             raise ValueError("point_mass has no physics solver options")
@@ -418,5 +450,5 @@ def make(
         from brax import envs as brax_envs
 
         brax_env = brax_envs.get_environment(name, backend="mjx", **options)
-    _set_solver_options(brax_env, solver_iterations, ls_iterations)
-    return BraxEnv(name, brax_env, length, cholesky)
+    brax_iterations = _set_solver_options(brax_env, solver_iterations, ls_iterations)
+    return BraxEnv(name, brax_env, length, cholesky, brax_iterations)

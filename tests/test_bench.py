@@ -490,8 +490,12 @@ def test_train_rows_take_one_solver_iterations_value():
     _, flags = bench.parse_flags(["train", "solver_iterations=2", "tasks=inverted_pendulum"])
     static = bench.train_static(flags, "inverted_pendulum")
     assert bench._train_row(flags, static)["solver_iterations"] == 2
-    _, flags = bench.parse_flags(["train"])
+    _, flags = bench.parse_flags(["train"])  # the library's per-task default (envs.DEFAULT_SOLVER_ITERATIONS)
+    assert bench._train_row(flags, bench.train_static(flags, "inverted_pendulum"))["solver_iterations"] == "default"
+    _, flags = bench.parse_flags(["train", "solver_iterations=brax"])
     assert bench._train_row(flags, bench.train_static(flags, "inverted_pendulum"))["solver_iterations"] is None
+    assert bench._ints_or_default("brax,default,3", "solver_iterations") == [None, "default", 3]
+    assert bench._ints_or_default("brax,default,3") == [None, None, 3]  # ls_iterations: its default is 8
     _, flags = bench.parse_flags(["train", "solver_iterations=1,2"])
     with pytest.raises(SystemExit, match="one solver_iterations value.*'1,2'"):
         bench._train_row(flags, bench.train_static(flags, "inverted_pendulum"))

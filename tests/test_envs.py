@@ -221,6 +221,21 @@ def test_solver_options_passthrough():
         envs.make("point_mass", ls_iterations=4)
 
 
+def test_default_solver_iteration_caps():
+    """envs.DEFAULT_SOLVER_ITERATIONS caps IP at 1, Reacher and Swimmer at 2 (brax: 100, 100, 8);
+    None keeps brax's; a bad value is refused naming it and the choices."""
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        for name, cap, brax in (("inverted_pendulum", 1, 100), ("reacher", 2, 100), ("swimmer", 2, 8)):
+            assert envs.make(name).sys.opt.iterations == cap == envs.DEFAULT_SOLVER_ITERATIONS[name]
+            own = envs.make(name, solver_iterations=None)
+            assert own.sys.opt.iterations == brax == own.brax_solver_iterations
+        with pytest.raises(ValueError, match="solver_iterations='fast'; valid choices: 'default', None"):
+            envs.make("reacher", solver_iterations="fast")
+        with pytest.raises(ValueError, match="solver_iterations=0"):
+            envs.make("reacher", solver_iterations=0)
+
+
 def test_static_solver_iterations_reach_the_trained_env_and_the_checkpoint_identity():
     """StaticConfig.solver_iterations (sweep key solver_iterations=K) caps MJX's solver of the env
     that make_trainer builds; None keeps brax's value and the identity of older checkpoints."""

@@ -232,8 +232,11 @@ def test_checkpoints_name_the_cholesky_choice_and_refuse_another(tmp_path):
     assert runner.env_identity(envs.make("point_mass")) == {}  # no MJX: nothing to match
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
-        assert runner.env_identity(envs.make("inverted_pendulum", cholesky="jax")) == {}
-        assert runner.env_identity(envs.make("inverted_pendulum", cholesky="unrolled")) == {"cholesky": "unrolled"}
+        assert runner.env_identity(envs.make("hopper", cholesky="jax")) == {}
+        assert runner.env_identity(envs.make("hopper", cholesky="unrolled")) == {"cholesky": "unrolled"}
+        # envs.DEFAULT_SOLVER_ITERATIONS' caps are named (older IP checkpoints, at brax's 100, refuse)
+        assert runner.env_identity(envs.make("inverted_pendulum", cholesky="jax")) == {"solver_iterations": 1}
+        assert runner.env_identity(envs.make("inverted_pendulum", solver_iterations=None, cholesky="jax")) == {}
     tree = {"x": np.arange(3.0, dtype=np.float32)}
     Checkpointer(tmp_path, metadata={"task": "t"}).save(1, tree)  # written with jax's Cholesky
     with pytest.raises(CheckpointError, match="cholesky: expected unrolled"):
