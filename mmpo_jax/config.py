@@ -62,7 +62,8 @@ class StaticConfig:
       learner_unroll: minibatch steps per iteration of the learner's `lax.scan` (its `unroll`): a
         GPU lever against per-iteration loop overhead; the arithmetic is the same for every value.
       solver_iterations: MJX's constraint-solver iteration cap (`envs.make`'s `solver_iterations`;
-        None: brax's value for the task). Not allowed for the toy task, which has no solver.
+        None: the library's, envs.DEFAULT_SOLVER_ITERATIONS where the task has one, else brax's).
+        Not allowed for the toy task, which has no solver.
     """
 
     algo: str = "mmpo"
@@ -256,7 +257,7 @@ def validate_static(cfg: StaticConfig) -> None:
     if cfg.solver_iterations is not None:
         if not isinstance(cfg.solver_iterations, int) or cfg.solver_iterations < 1:
             raise ConfigError(f"solver_iterations={cfg.solver_iterations!r}; valid choices: an integer >= 1 "
-                              "or None (brax's value)")
+                              "or None (the library's default)")
         if cfg.task in envs.TOY_NAMES:
             raise ConfigError(f"solver_iterations={cfg.solver_iterations} is not valid for task {cfg.task!r}, "
                               f"which has no physics solver; valid choices: None, or a task of {', '.join(envs.NAMES)}")
