@@ -80,10 +80,21 @@ def _newer(entry, old):
     return old is None or str(entry.get("measured_at", "")) >= str(old.get("measured_at", ""))
 
 
+def _default_solver(task, row) -> bool:
+    """The row's env had the library's solver iterations as they stand now: the cap of
+    envs.DEFAULT_SOLVER_ITERATIONS (read from the row's recorded `opt`) on the tasks that have one,
+    brax's (no explicit value) on the others. Rows of capped tasks at brax's value, measured before
+    the caps existed, are then not the library's default any more."""
+    from mmpo_jax.envs import DEFAULT_SOLVER_ITERATIONS
+
+    if task in DEFAULT_SOLVER_ITERATIONS:
+        return (row.get("opt") or {}).get("iterations") == DEFAULT_SOLVER_ITERATIONS[task]
+    return row.get("solver_iterations") in (None, "default")
+
+
 def _raw_default(row) -> bool:
-    """A raw row at the library's defaults: envs' line search and solver iterations, nothing off
-    ("default"; None in files written before envs.DEFAULT_SOLVER_ITERATIONS, when brax's was it)."""
-    from_default = row.get("solver_iterations") in (None, "default") and row.get("disable", "none") == "none"
+    """A raw row at the library's defaults: envs' line search and solver iterations, nothing off."""
+    from_default = _default_solver(row.get("task"), row) and row.get("disable", "none") == "none"
     return from_default and row.get("ls_iterations") in (8, None) and "error" not in row
 
 
@@ -128,7 +139,8 @@ def collect(docs, device=None):
                         cell[str(row["batch"])] = entry
             continue
         for task, row in (doc.get("train") or {}).items():
-            if "error" in row or "train_sps" not in row or row.get("learner_unroll", 1) != 1:
+            if ("error" in row or "train_sps" not in row or row.get("learner_unroll", 1) != 1
+                    or not _default_solver(task, row)):
                 continue  # failed, or a lever's measurement (not the library's default)
             entry = {k: row[k] for k in TASK_KEYS if k in row}
             if _newer(entry, out["tasks"].get(task)):

@@ -92,7 +92,7 @@ def test_cards_are_never_mixed():
 
 def test_cli_writes_three_files_and_skips_its_own_output(tmp_path):
     src, out = tmp_path / "call1", tmp_path / "bench"
-    _write(src, "x-throughput.json", _throughput_doc(H100, train={"reacher": _train_row(10.0, 9.0, "t")}))
+    _write(src, "x-throughput.json", _throughput_doc(H100, train={"hopper": _train_row(10.0, 9.0, "t")}))
     _write(src, "latest.json", {"device": "ignored card"})  # a derived file: never a source
     latest.main([str(src), f"out={out}"])
     files = sorted(os.listdir(out))
@@ -100,7 +100,7 @@ def test_cli_writes_three_files_and_skips_its_own_output(tmp_path):
                      "latest.json"]
     with open(out / "latest.json") as f:
         doc = json.load(f)
-    assert doc["tasks"]["reacher"]["train_sps"] == 9.0
+    assert doc["tasks"]["hopper"]["train_sps"] == 9.0
     latest.main([str(src), str(out), f"out={out}"])  # its own files among the sources: skipped
     with open(out / "latest.json") as f:
         assert json.load(f)["sources"] == doc["sources"]
@@ -139,3 +139,22 @@ def test_lever_files_and_older_raw_rows_do_not_replace_defaults():
     out = latest.collect([("on.json", on), ("off.json", off), ("new.json", new), ("old.json", old)])
     assert out["tasks"]["hopper"]["train_sps"] == 900.0 and "off.json" in out["skipped_sources"][0]
     assert out["raw"]["hopper"]["1"]["sps"] == 300.0  # the newer measurement, whatever the order
+
+
+def test_capped_tasks_count_only_rows_at_their_cap():
+    """envs.DEFAULT_SOLVER_ITERATIONS: a reacher row counts when its recorded opt has the cap; a
+    newer row at brax's 100 (a peer of the cap, or a file from before it) is not the default."""
+    cap = {"iterations": 2, "ls_iterations": 8}
+    docs = [("cap.json", _throughput_doc(H100, train={
+                "reacher": _train_row(1000.0, 900.0, "2026-12-20T01:00:00", solver_iterations=2, opt=cap),
+                "hopper": _train_row(1000.0, 950.0, "2026-12-20T01:00:00", solver_iterations=2,
+                                     opt={"iterations": 2})})),  # a lever on an uncapped task
+            ("brax.json", _throughput_doc(H100, train={
+                "reacher": _train_row(1000.0, 800.0, "2026-12-20T02:00:00", solver_iterations=None,
+                                      opt={"iterations": 100, "ls_iterations": 8})})),
+            ("raw.json", _raw_doc(H100, [_raw_row("reacher", 1, 300.0, opt={"iterations": 100}),
+                                         _raw_row("reacher", 4096, 5e5, solver_iterations="default", opt=cap)]))]
+    out = latest.collect(docs)
+    assert out["tasks"]["reacher"]["train_sps"] == 900.0 and out["tasks"]["reacher"]["source"] == "cap.json"
+    assert "hopper" not in out["tasks"]
+    assert "1" not in out["raw"]["reacher"] and out["raw"]["reacher"]["4096"]["sps"] == 5e5
