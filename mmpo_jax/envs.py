@@ -357,7 +357,8 @@ DEFAULT_SOLVER_ITERATIONS = {"inverted_pendulum": 1, "reacher": 2, "swimmer": 2}
 keep brax's: 4 on hopper, walker2d and halfcheetah, 100 on inverted_double_pendulum, which showed
 no such gap). brax gives IP and Reacher 100 and Swimmer 8. MJX's batched solver loop runs until
 the slowest env of the batch converges, and trained policies drive a few envs into joint limits
-where it takes 2-5 iterations; the caps remove that wait. Measured (`benchmarks/README.md`, twenty-sixth session):
+where it takes 2-5 iterations; the caps remove that wait. Measured (`benchmarks/README.md`,
+twenty-sixth session):
 - an H200 at 48 runs x 4 envs, training vs raw stepping: IP 0.76 -> 0.90, Reacher 0.84 -> 0.88,
   Swimmer 0.82 -> 0.94 (issue 6's ratio);
 - CPU, Table 3.4 at 12 runs x 1e6 steps: Reacher at 2 (and IP at 2) trained bit-identically to
