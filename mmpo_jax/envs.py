@@ -362,9 +362,10 @@ twenty-sixth session):
 - an H200 at 48 runs x 4 envs, training vs raw stepping: IP 0.76 -> 0.90, Reacher 0.84 -> 0.88,
   Swimmer 0.82 -> 0.94 (issue 6's ratio);
 - CPU, Table 3.4 at 12 runs x 1e6 steps: Reacher at 2 (and IP at 2) trained bit-identically to
-  brax's setting. IP at 1 moves fixed-action trajectories by at most 4.1e-5 in q over 500 steps
-  of a trained policy's actions; Swimmer at 2 by 0.065, inside the 0.116 that a 1e-6 change of
-  the actions gives this chaotic task; neither changed the final returns beyond their seed spread.
+  brax's setting; IP at 1 and Swimmer at 2 kept the final returns within their seed spread.
+- CPU, a trained policy's actions replayed open-loop over 32 envs x 1000 steps: Reacher
+  bit-identical; IP within the change that moving every action by 1e-6 gives (1.03 vs 1.11 in q);
+  Swimmer within 0.04 in q and 0.2 in return (1.1%), more than that yardstick (0.0065 / 0.013).
 `make(name, solver_iterations=None)` keeps brax's value."""
 
 
