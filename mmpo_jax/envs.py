@@ -434,12 +434,10 @@ def make(
     if length < 1:
         raise ValueError(f"episode_length must be >= 1, got {length}")
     cholesky = resolve_cholesky(name, cholesky)
-    if isinstance(solver_iterations, str):
-        if solver_iterations != "default":
-            raise ValueError(f"solver_iterations={solver_iterations!r}; valid choices: 'default', None "
-                             "(brax's value) or an integer >= 1")
+    if solver_iterations == "default":
         solver_iterations = DEFAULT_SOLVER_ITERATIONS.get(name)
-    elif solver_iterations is not None and (int(solver_iterations) != solver_iterations or solver_iterations < 1):
+    elif solver_iterations is not None and (isinstance(solver_iterations, str) or solver_iterations < 1
+                                            or int(solver_iterations) != solver_iterations):
         raise ValueError(f"solver_iterations={solver_iterations!r}; valid choices: 'default', None "
                          "(brax's value) or an integer >= 1")
     if name == "point_mass":
