@@ -45,9 +45,11 @@ PLOTS = (  # metric, file, y label, title
 
 # ----------------------------------------------------------------------------------------- loading
 
-def load_run(run_dir: str) -> dict[str, Any]:
-    """config.json + results.json + metrics.npz of a finished run directory."""
-    for f in ("config.json", "results.json", "metrics.npz"):
+def load_run(run_dir: str, curves: bool = True) -> dict[str, Any]:
+    """config.json + results.json + metrics.npz of a finished run directory. curves=False (what a
+    `--baseline` comparison needs: final returns only) also takes a directory without metrics.npz,
+    e.g. one committed without its 1.2 MB of curves; its groups' "metrics" are then empty."""
+    for f in ("config.json", "results.json") + (("metrics.npz",) if curves else ()):
         if not os.path.exists(os.path.join(run_dir, f)):
             raise FileNotFoundError(f"{run_dir} has no {f}: not a finished run directory "
                                     f"(rerun its sweep command to finish it)")
@@ -55,7 +57,8 @@ def load_run(run_dir: str) -> dict[str, Any]:
         cfg = json.load(f)
     with open(os.path.join(run_dir, "results.json")) as f:
         res = json.load(f)
-    metrics = files.load_npz(os.path.join(run_dir, "metrics.npz"))
+    npz = os.path.join(run_dir, "metrics.npz")
+    metrics = files.load_npz(npz) if curves or os.path.exists(npz) else {}
     groups = []
     for g in res["groups"]:
         g = dict(g)
@@ -143,8 +146,8 @@ def merge(runs: list[dict[str, Any]]) -> dict[str, Any]:
     return out
 
 
-def load(run_dirs: list[str]) -> dict[str, Any]:
-    runs = [load_run(d) for d in run_dirs]
+def load(run_dirs: list[str], curves: bool = True) -> dict[str, Any]:
+    runs = [load_run(d, curves) for d in run_dirs]
     return runs[0] if len(runs) == 1 else merge(runs)
 
 
@@ -694,7 +697,7 @@ def compare_main(run_dirs: list[str], baseline: list[str], out: str | None, marg
         print(f"error: --margin {margin} is out of range: a share of the task's span in [0, 1)", file=sys.stderr)
         return 2
     try:
-        base, new = load(baseline), load(run_dirs)
+        base, new = load(baseline, curves=False), load(run_dirs, curves=False)
     except FileNotFoundError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2

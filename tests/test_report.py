@@ -248,3 +248,7 @@ def test_noninferiority_verdicts_and_cli(tmp_path, capsys):
     assert report.main([better, "--baseline", base, "--margin", "1.5"]) == 2
     assert "--margin 1.5 is out of range" in capsys.readouterr().err
     assert report.main([better, "--baseline", str(tmp_path / "nope")]) == 2
+    os.remove(os.path.join(base, "metrics.npz"))  # a committed run without its curves still compares
+    assert report.main([better, "--baseline", base]) == 0
+    with pytest.raises(FileNotFoundError, match="no metrics.npz"):
+        report.load([base])  # ... but the tables and plots need them
