@@ -27,7 +27,7 @@ Conventions (SPEC sections 7 and 8):
   `opt.iterations` / `opt.ls_iterations`; None leaves brax's setting unchanged (brax's MJX models
   keep MuJoCo's `ls_iterations=50`, the XML's `solver_maxls` never reaches MJX). The defaults are
   `ls_iterations=DEFAULT_LS_ITERATIONS` (8): same trajectories, a fraction of the step latency;
-  and DEFAULT_SOLVER_ITERATIONS's caps on IP (1), Reacher and Swimmer (2), which stop the batch
+  and DEFAULT_SOLVER_ITERATIONS's caps on IP (1), Reacher (2) and Swimmer (3), which stop the batch
   waiting for the few envs a trained policy drives into joint limits.
 - MJX's dense Cholesky factor and solves (`cholesky=`): `mmpo_jax.small_linalg`'s unrolled
   elementwise version ("unrolled") or jax.scipy.linalg's ("jax": LAPACK on CPU, cuSOLVER / cuBLAS
@@ -352,20 +352,21 @@ DEFAULT_LS_ITERATIONS = 8
 an H200 stepped hopper at batch 4096 3.3x faster (`benchmarks/`)."""
 
 
-DEFAULT_SOLVER_ITERATIONS = {"inverted_pendulum": 1, "reacher": 2, "swimmer": 2}
+DEFAULT_SOLVER_ITERATIONS = {"inverted_pendulum": 1, "reacher": 2, "swimmer": 3}
 """MJX constraint-solver iterations `make` caps these tasks at unless told otherwise (the other four
 keep brax's: 4 on hopper, walker2d and halfcheetah, 100 on inverted_double_pendulum, which showed
 no such gap). brax gives IP and Reacher 100 and Swimmer 8. MJX's batched solver loop runs until
 the slowest env of the batch converges, and trained policies drive a few envs into joint limits
 where it takes 2-5 iterations; the caps remove that wait. Measured (`benchmarks/README.md`,
-twenty-sixth session):
+twenty-sixth and twenty-seventh sessions):
 - an H200 at 48 runs x 4 envs, training vs raw stepping: IP 0.76 -> 0.90, Reacher 0.84 -> 0.88,
-  Swimmer 0.82 -> 0.94 (issue 6's ratio);
+  Swimmer 0.81 -> 0.86 (issue 6's ratio; Swimmer at 2 gave 0.95, at 4 0.81);
 - CPU, Table 3.4 at 12 runs x 1e6 steps: Reacher at 2 (and IP at 2) trained bit-identically to
-  brax's setting; IP at 1 and Swimmer at 2 kept the final returns within their seed spread.
-- CPU, a trained policy's actions replayed open-loop over 32 envs x 1000 steps: Reacher
-  bit-identical; IP within the change that moving every action by 1e-6 gives (1.03 vs 1.11 in q);
-  Swimmer within 0.04 in q and 0.2 in return (1.1%), more than that yardstick (0.0065 / 0.013).
+  brax's setting; IP at 1 kept the final returns within their seed spread;
+- CPU, a trained policy's actions replayed open-loop over 32 envs x 1000 steps, against the change
+  that moving every action by 1e-6 gives under brax's setting (the yardstick): Reacher
+  bit-identical; IP within the yardstick (1.03 vs 1.11 in q); Swimmer at 3 within 5.3e-4 in q and
+  0.002 in return, inside the yardstick's 0.0065 / 0.013 (at 2: 0.0375 / 0.19, outside it, hence 3).
 `make(name, solver_iterations=None)` keeps brax's value."""
 
 

@@ -222,11 +222,11 @@ def test_solver_options_passthrough():
 
 
 def test_default_solver_iteration_caps():
-    """envs.DEFAULT_SOLVER_ITERATIONS caps IP at 1, Reacher and Swimmer at 2 (brax: 100, 100, 8);
+    """envs.DEFAULT_SOLVER_ITERATIONS caps IP at 1, Reacher at 2 and Swimmer at 3 (brax: 100, 100, 8);
     None keeps brax's; a bad value is refused naming it and the choices."""
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
-        for name, cap, brax in (("inverted_pendulum", 1, 100), ("reacher", 2, 100), ("swimmer", 2, 8)):
+        for name, cap, brax in (("inverted_pendulum", 1, 100), ("reacher", 2, 100), ("swimmer", 3, 8)):
             assert envs.make(name).sys.opt.iterations == cap == envs.DEFAULT_SOLVER_ITERATIONS[name]
             own = envs.make(name, solver_iterations=None)
             assert own.sys.opt.iterations == brax == own.brax_solver_iterations
