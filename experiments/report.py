@@ -47,8 +47,8 @@ PLOTS = (  # metric, file, y label, title
 
 def load_run(run_dir: str, curves: bool = True) -> dict[str, Any]:
     """config.json + results.json + metrics.npz of a finished run directory. curves=False (what a
-    `--baseline` comparison needs: final returns only) also takes a directory without metrics.npz,
-    e.g. one committed without its 1.2 MB of curves; its groups' "metrics" are then empty."""
+    `--baseline` comparison needs: final returns only) skips metrics.npz, so a directory committed
+    without its curves loads too and pools with one that has them; the groups' "metrics" are empty."""
     for f in ("config.json", "results.json") + (("metrics.npz",) if curves else ()):
         if not os.path.exists(os.path.join(run_dir, f)):
             raise FileNotFoundError(f"{run_dir} has no {f}: not a finished run directory "
@@ -58,7 +58,7 @@ def load_run(run_dir: str, curves: bool = True) -> dict[str, Any]:
     with open(os.path.join(run_dir, "results.json")) as f:
         res = json.load(f)
     npz = os.path.join(run_dir, "metrics.npz")
-    metrics = files.load_npz(npz) if curves or os.path.exists(npz) else {}
+    metrics = files.load_npz(npz) if curves else {}
     groups = []
     for g in res["groups"]:
         g = dict(g)

@@ -156,6 +156,8 @@ def test_merge_pools_more_seeds_of_the_same_experiment(tmp_path):
     assert report.load([e, f])["groups"][0]["seeds"] == [0, 1, 2, 3, 4, 5]
     with pytest.warns(UserWarning, match="not the same experiment"):
         assert report.load([a, f])["groups"][0]["seeds"] == [0, 1, 2]
+    os.remove(os.path.join(a, "metrics.npz"))  # committed without its curves: still pools for a comparison
+    assert report.load([a, b], curves=False)["groups"][0]["seeds"] == [0, 1, 2, 3, 4, 5]
 
 
 def test_curve_carries_returns_forward_and_drops_nan_seeds(tmp_path):
