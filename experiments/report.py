@@ -57,8 +57,7 @@ def load_run(run_dir: str, curves: bool = True) -> dict[str, Any]:
         cfg = json.load(f)
     with open(os.path.join(run_dir, "results.json")) as f:
         res = json.load(f)
-    npz = os.path.join(run_dir, "metrics.npz")
-    metrics = files.load_npz(npz) if curves else {}
+    metrics = files.load_npz(os.path.join(run_dir, "metrics.npz")) if curves else {}
     groups = []
     for g in res["groups"]:
         g = dict(g)

@@ -4,8 +4,9 @@
 # with carry [".whl"]. Runs `experiments.sweep preset=table3.4 env=T num_envs=N seeds=SEEDS` for every task x N at once
 # under an MPS daemon, each under `timeout LIMIT`, then `experiments.report RUN_N --baseline RUN_16` per task and N.
 # Results: $OUT/nenv.tgz (one file: the device tool's fetch has a file-count limit) with <task>-<N>/{config,results}.json
-# + metrics.npz (checkpoints stay behind), the sweeps' logs and cmp/<name>/comparison.md; the comparison rows are printed. EXTRA: more sweep words (e.g. total_steps=8192 for a smoke run); LOCAL=1 skips
-# the wheel install (a CPU smoke run: no MPS there, the sweeps then share the CPU).
+# + metrics.npz (checkpoints stay behind), the sweeps' logs and cmp/<name>/comparison.md; the comparison rows are
+# printed. EXTRA: more sweep words (e.g. total_steps=8192 for a smoke run); LOCAL=1 skips the wheel install (a CPU
+# smoke run: no MPS there, the sweeps then share the CPU).
 # VARIANTS="task:N:word ...": more sweeps, each the task at N with one more sweep word, written to <task>-<N>-<word>
 # ('=' becomes '_') and compared against <task>-<N>, e.g. VARIANTS="swimmer:16 swimmer:16:solver_iterations=8" for brax's
 # cap against the default (an entry without a word is just <task>-<N>, for a task that is not in NENV_TASKS).
