@@ -53,7 +53,8 @@ Flags
   a raw step's time, depends on the action distribution.
 - ls_iterations (default 8, the library's envs.DEFAULT_LS_ITERATIONS), solver_iterations (default:
   the library's, envs.DEFAULT_SOLVER_ITERATIONS where a task has one, else brax's): comma lists;
-  `brax` = brax's unchanged setting, `default` the library's (e.g. `solver_iterations=brax,default,1`).
+  `brax` = brax's unchanged setting; `default` is the library's for solver_iterations (e.g.
+  `solver_iterations=brax,default,1`), but for ls_iterations an older spelling of `brax` (write 8).
   Every combination is measured. train takes one value of each (its env and its raw peer alike).
 - command_buffers (1): XLA_FLAGS gets mmpo_jax.xla_flags.LOOP_COMMAND_BUFFERS (GPU while loops as
   CUDA-graph conditionals) before JAX starts, as experiments.sweep does; 0 leaves XLA_FLAGS alone.
@@ -234,9 +235,10 @@ def parse_flags(argv):
 
 
 def _ints_or_default(text, key="ls_iterations"):
-    """'8,brax' -> [8, None]: None keeps brax's own solver setting. `default` is the library's:
-    None for ls_iterations (whose flag default is already the library's 8), "default" for
-    solver_iterations (envs.make's per-task DEFAULT_SOLVER_ITERATIONS, else brax's)."""
+    """'8,brax' -> [8, None]: None keeps brax's own solver setting. `default`: "default" for
+    solver_iterations (envs.make's per-task DEFAULT_SOLVER_ITERATIONS, else brax's); for
+    ls_iterations None, brax's 50, as the word meant before the caps existed (the flag's own
+    default, 8, is the library's)."""
     lib = "default" if key == "solver_iterations" else None
     return [None if v == "brax" else lib if v == "default" else int(v) for v in text.split(",") if v]
 
