@@ -968,10 +968,12 @@ children half of it before its own watchdog: the parent then still merges what t
 finished (its watchdog used to fire together with theirs, and the merged file lost every row)."""
 
 
-def child_words(mode, argv, group, out, sync, k, index):
+def child_words(mode, argv, group, out, sync, k, index, hard):
+    """One child's command line: the parent's words less its own (tasks, out, procs, tag,
+    hard_seconds), plus the child's group, folder and `hard` (the parent's hard_seconds, 0 for none)
+    less CHILD_MARGIN_S."""
     keep = [w for w in argv[1:] if w.partition("=")[0] not in ("tasks", "out", "procs", "tag", "hard_seconds")]
-    hard = dict(w.partition("=")[::2] for w in argv[1:]).get("hard_seconds", "0")
-    child_hard = max(float(hard) - CHILD_MARGIN_S, 1.0) if float(hard) > 0 else 0
+    child_hard = max(hard - CHILD_MARGIN_S, 1.0) if hard > 0 else 0
     return [sys.executable, "-m", "experiments.bench", mode, *keep, f"tasks={','.join(group)}",
             f"out={out}", "procs=1", f"hard_seconds={child_hard:g}", f"_sync={sync}", f"_procs={k}",
             f"_index={index}"]
@@ -990,13 +992,12 @@ def run_children(mode, flags, argv):
     os.makedirs(flags["out"], exist_ok=True)
     sync = tempfile.mkdtemp(prefix=".procs-", dir=flags["out"])
     env = dict(os.environ, XLA_PYTHON_CLIENT_MEM_FRACTION=f"{0.9 / k:.3f}")
-    procs = []
+    procs, hard = [], float(flags["hard_seconds"])
     for i, group in enumerate(groups):
         out = os.path.join(sync, f"w{i}")
         log = open(os.path.join(sync, f"w{i}.log"), "w")
-        cmd = child_words(mode, argv, group, out, sync, k, i)
+        cmd = child_words(mode, argv, group, out, sync, k, i, hard)
         procs.append((group, out, subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, env=env), log))
-    hard = float(flags["hard_seconds"])
     hard = hard - CHILD_MARGIN_S / 2 if hard else (float(flags["max_seconds"]) + 120 if float(flags["max_seconds"]) else 0)
     t0, done = time.time(), []
     for group, out, proc, log in procs:

@@ -155,10 +155,10 @@ def test_procs_children_end_before_the_parent_so_it_can_merge():
     still merges the rows its children finished (H200, 2026-12-20: parent and children used to
     stop together at 210 s, and the merged file held none of the finished IP row)."""
     words = ["train", "tasks=a,b", "hard_seconds=210", "max_seconds=180", "procs=2"]
-    child = bench.child_words("train", words, ["a"], "/o", "/s", 2, 0)
+    child = bench.child_words("train", words, ["a"], "/o", "/s", 2, 0, 210.0)
     assert [w for w in child if w.startswith("hard_seconds=")] == [f"hard_seconds={210 - bench.CHILD_MARGIN_S:g}"]
     assert "max_seconds=180" in child and "tasks=a" in child and "procs=1" in child
-    free = bench.child_words("train", ["train", "tasks=a,b", "procs=2"], ["b"], "/o", "/s", 2, 1)
+    free = bench.child_words("train", ["train", "tasks=a,b", "procs=2"], ["b"], "/o", "/s", 2, 1, 0.0)
     assert "hard_seconds=0" in free
 
 
