@@ -998,11 +998,11 @@ def run_children(mode, flags, argv):
         log = open(os.path.join(sync, f"w{i}.log"), "w")
         cmd = child_words(mode, argv, group, out, sync, k, i, hard)
         procs.append((group, out, subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, env=env), log))
-    hard = hard - CHILD_MARGIN_S / 2 if hard else (float(flags["max_seconds"]) + 120 if float(flags["max_seconds"]) else 0)
+    wait_s = hard - CHILD_MARGIN_S / 2 if hard else (float(flags["max_seconds"]) + 120 if float(flags["max_seconds"]) else 0)
     t0, done = time.time(), []
     for group, out, proc, log in procs:
         try:
-            proc.wait(timeout=max(hard - (time.time() - t0), 1.0) if hard else None)
+            proc.wait(timeout=max(wait_s - (time.time() - t0), 1.0) if wait_s else None)
         except subprocess.TimeoutExpired:
             proc.kill()
             proc.wait()

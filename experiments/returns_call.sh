@@ -27,6 +27,9 @@ for v in ${VARIANTS:-}; do vname $v; sweep $name $task $n $word; done
 while [ -n "$(jobs -r)" ]; do sleep 30; echo "t=$(( $(date +%s) - T0 )) $(for f in $R/*.log; do echo -n "$(basename $f .log): $(tail -c 300 $f | tr '\r' '\n' | grep -v '^$' | tail -1 | cut -c1-60) | "; done)"; done
 echo "== done t=$(( $(date +%s) - T0 ))"; echo quit | nvidia-cuda-mps-control 2>/dev/null
 for d in $R/*/; do n=$(basename $d); [ -f $d/results.json ] || { echo "$n unfinished"; tail -5 $R/$n.log; continue; }; grep -E "compile|wall|steps/s" $R/$n.log | tail -3; done
-for task in ${NENV_TASKS//,/ }; do for n in $NS; do [ $n = 16 ] || { [ -f $R/$task-$n/results.json ] && [ -f $R/$task-16/results.json ] && python3 -m experiments.report $R/$task-$n --baseline $R/$task-16 --out $R/cmp/$task-$n | grep "^| [A-Z]" | sed "s/^/N=$n /"; }; done; done
-for v in ${VARIANTS:-}; do vname $v; [ -n "$word" ] && [ -f $R/$name/results.json ] && [ -f $R/$task-$n/results.json ] && python3 -m experiments.report $R/$name --baseline $R/$task-$n --out $R/cmp/$name | grep "^| [A-Z]" | sed "s/^/$name /"; done
+compare() {  # compare NEW BASE LABEL: experiments.report NEW --baseline BASE into cmp/NEW, its rows printed after LABEL
+  [ -f $R/$1/results.json ] && [ -f $R/$2/results.json ] && python3 -m experiments.report $R/$1 --baseline $R/$2 --out $R/cmp/$1 | grep "^| [A-Z]" | sed "s/^/$3 /"
+}
+for task in ${NENV_TASKS//,/ }; do for n in $NS; do [ $n = 16 ] || compare $task-$n $task-16 N=$n; done; done
+for v in ${VARIANTS:-}; do vname $v; [ -n "$word" ] && compare $name $task-$n $name; done
 (cd $R && tar czf $OUT/nenv.tgz $(ls -d */config.json */results.json */metrics.npz cmp 2>/dev/null) *.log) && ls -la $OUT/nenv.tgz
