@@ -1,10 +1,12 @@
 """Merge benchmark folders of one card into `benchmarks/latest.json` (+ a dated copy latest-<card>-<date>.json and .md).
 
     python -m experiments.latest benchmarks/nvidia-h100-2026-12-14-call1 benchmarks/... [out=benchmarks]
-        [device="NVIDIA H100 80GB HBM3"] [t34_log=PATH]
+        [device="NVIDIA H100 80GB HBM3"] [t34_log=PATH[,PATH...]]
 
-t34_log: a table3_4 bench log whose call's results file was lost; Table 3.4's wall is then read
-from its lines when no source has a `_total` (see `table3_4_from_log`).
+t34_log: a table3_4 bench log whose call's results file was lost, or the logs of a chain of calls
+in call order (each later call resumed the earlier one's checkpoints); Table 3.4's wall is then read
+from their lines when no source has a measured `_total` (see `table3_4_from_log`,
+`table3_4_from_logs`).
 
 The GPU calls of a session each write a folder (`experiments.bench` output: `<card>-throughput.json`
 from the train / brax_ppo / table3_4 modes, `<card>-<date>.json` from the raw mode). This gathers,
@@ -169,11 +171,9 @@ _STARTED = re.compile(r"^table3_4: started (\S+) ")
 _FINISHED = re.compile(r"^table3_4: (\S+) finished in ([0-9.]+) s \(rc (-?\d+)\)")
 
 
-def table3_4_from_log(text, tasks=SEVEN):
-    """Table 3.4's wall time from an `experiments.bench table3_4` log (its printed lines), for when
-    the results file of that call was lost. Only when every Table 3.4 task started before any sweep
-    finished (all ran at once) is the longest task's wall the protocol's wall; else SystemExit.
-    Returns the `_total`-like dict (measured from the first sweep's start)."""
+def _finished_in(text, tasks):
+    """{task: (wall_s, rc)} of `tasks` in one bench log; SystemExit when one of them started after
+    another task had finished (they did not all run at once, so walls do not add up to a call's)."""
     started, finished, first_finish = [], {}, None
     for i, line in enumerate(text.splitlines()):
         if m := _STARTED.match(line):
@@ -182,14 +182,80 @@ def table3_4_from_log(text, tasks=SEVEN):
             first_finish = i if first_finish is None else first_finish
             finished.setdefault(m.group(1), (float(m.group(2)), int(m.group(3))))
     late = [t for i, t in started if t in tasks and first_finish is not None and i > first_finish]
+    if late:
+        raise SystemExit(f"log does not give Table 3.4's wall: started late {late}")
+    return {t: finished[t] for t in tasks if t in finished}
+
+
+def table3_4_from_log(text, tasks=SEVEN):
+    """Table 3.4's wall time from an `experiments.bench table3_4` log (its printed lines), for when
+    the results file of that call was lost. Only when every Table 3.4 task started before any sweep
+    finished (all ran at once) is the longest task's wall the protocol's wall; else SystemExit.
+    Returns the `_total`-like dict (measured from the first sweep's start)."""
+    finished = _finished_in(text, tasks)
     lacking = [t for t in tasks if t not in finished or finished[t][1] != 0]
-    if lacking or late:
-        raise SystemExit(f"log does not give Table 3.4's wall: unfinished or failed {lacking}, started late {late}")
+    if lacking:
+        raise SystemExit(f"log does not give Table 3.4's wall: unfinished or failed {lacking}")
     return {"table3_4_wall_s": max(finished[t][0] for t in tasks), "measured": True,
             "tasks_done": len(tasks), "per_task_wall_s": {t: finished[t][0] for t in tasks},
             "basis": ("the bench log's per-task walls; all tasks started together before any finished, so "
                       "the longest is the protocol's wall from the first sweep's start (compile included; "
                       "the bench's own MPS setup before it not included)")}
+
+
+_CALL_END = (re.compile(r"measured wall of this invocation ([0-9.]+) s"),
+             re.compile(r"^hard_seconds reached at ([0-9.]+) s"))
+_KEPT = re.compile(r"^table3_4: (\S+) was finished by an earlier call")
+
+
+def _call_wall(text):
+    """A bench log's own wall: its "measured wall of this invocation" line, else the time its
+    `hard_seconds` stop printed (whole seconds); None when the log states neither."""
+    for pattern in _CALL_END:
+        found = [float(m.group(1)) for line in text.splitlines() if (m := pattern.search(line))]
+        if found:
+            return found[-1]
+    return None
+
+
+def table3_4_from_logs(texts, tasks=SEVEN):
+    """Table 3.4's wall from the logs of a chain of `experiments.bench table3_4` calls on one runs_dir
+    (`texts` in call order; each later call resumed the earlier one's checkpoints), for when the chain's
+    results file lost the earlier walls. Every task must finish (rc 0) in some call, and within each
+    call every task it ran must start before any finished (as `table3_4_from_log` asks of one log).
+    The wall is the sum of the earlier calls' own walls (`_call_wall`) plus the last call's longest
+    task: an upper bound on one uninterrupted run, since a resume reloads its programs and redoes up
+    to one checkpoint chunk. One log: `table3_4_from_log`. Else SystemExit naming what is lacking."""
+    if len(texts) == 1:
+        return table3_4_from_log(texts[0], tasks)
+    done, earlier = {}, 0.0
+    for i, text in enumerate(texts):
+        kept = {m.group(1) for line in text.splitlines() if (m := _KEPT.match(line))}
+        ran = tuple(t for t in tasks if t not in kept and t not in done)
+        part = _finished_in(text, ran) if ran else {}
+        for t, (wall, rc) in part.items():
+            if rc == 0:
+                done[t] = (i, wall)
+        if i < len(texts) - 1:
+            own = _call_wall(text)
+            if own is None:
+                raise SystemExit(f"log {i + 1} of {len(texts)} states no wall of its own (no 'measured wall of "
+                                 "this invocation' or 'hard_seconds reached at' line)")
+            earlier += own
+    lacking = [t for t in tasks if t not in done]
+    if lacking:
+        raise SystemExit(f"logs do not give Table 3.4's wall: unfinished or failed {lacking}")
+    last = [w for i, w in done.values() if i == len(texts) - 1]
+    if not last:
+        raise SystemExit("the last log finished no task: its wall is not Table 3.4's end")
+    per_call = [_call_wall(t) for t in texts[:-1]]
+    return {"table3_4_wall_s": earlier + max(last), "measured": True, "tasks_done": len(tasks),
+            "calls": len(texts), "earlier_calls_wall_s": per_call,
+            "per_task_wall_s": {t: w for t, (_, w) in done.items()},
+            "basis": ("the sum of the chain's calls: each earlier call's own wall from its log, plus the last "
+                      "call's longest task (all of a call's tasks started together); an upper bound on one "
+                      "uninterrupted run's wall, since a resume reloads its programs and redoes up to one "
+                      "checkpoint chunk")}
 
 
 def missing_keys(out):
@@ -269,9 +335,13 @@ def main(argv=None):
     if not sources:
         raise SystemExit("give one or more benchmark folders or files")
     out = collect(load_sources(sources), opts.get("device"))
-    if "t34_log" in opts and "table3_4_wall_s" not in out:
-        with open(opts["t34_log"]) as f:
-            out["table3_4"] = dict(table3_4_from_log(f.read()), source=opts["t34_log"])
+    if "t34_log" in opts and not out.get("table3_4_wall_s_measured"):  # a measured figure beats a projection
+        logs = opts["t34_log"].split(",")
+        texts = []
+        for path in logs:
+            with open(path) as f:
+                texts.append(f.read())
+        out["table3_4"] = dict(table3_4_from_logs(texts), source=opts["t34_log"])
         out["table3_4_wall_s"] = out["table3_4"]["table3_4_wall_s"]
         out["table3_4_wall_s_measured"] = True
         out["missing"] = missing_keys(out)

@@ -130,6 +130,25 @@ def test_table3_4_wall_from_a_log_only_when_all_tasks_ran_at_once():
         latest.table3_4_from_log("\n".join(failed), tasks)
 
 
+def test_table3_4_wall_from_a_chain_of_logs_adds_the_earlier_calls():
+    tasks = ("a", "b")
+    first = ["table3_4: started a (1 running)", "table3_4: started b (2 running)",
+             "table3_4: a finished in 134 s (rc 0)", "hard_seconds reached at 575 s while running nothing; process ended"]
+    second = ["table3_4: started a (1 running)", "table3_4: started b (2 running)",
+              "table3_4: a was finished by an earlier call; its row is kept", "table3_4: b finished in 298 s (rc 0)",
+              "table3_4_wall_s = 297.7 s (PROJECTED (not measured); ...); measured wall of this invocation 297.7 s"]
+    total = latest.table3_4_from_logs(["\n".join(first), "\n".join(second)], tasks)
+    assert total["table3_4_wall_s"] == 575.0 + 298.0 and total["calls"] == 2
+    assert total["earlier_calls_wall_s"] == [575.0] and total["per_task_wall_s"] == {"a": 134.0, "b": 298.0}
+    with pytest.raises(SystemExit, match="log 1 of 2 states no wall"):  # the first call's end is unknown
+        latest.table3_4_from_logs(["\n".join(first[:3]), "\n".join(second)], tasks)
+    with pytest.raises(SystemExit, match="unfinished or failed \\['b'\\]"):  # b failed in the resume too
+        latest.table3_4_from_logs(["\n".join(first), "\n".join(second[:3] + ["table3_4: b finished in 9 s (rc 1)"])],
+                                  tasks)
+    assert latest.table3_4_from_logs(["\n".join(first[:2] + [first[2], "table3_4: b finished in 404 s (rc 0)"])],
+                                     tasks)["table3_4_wall_s"] == 404.0  # one log: table3_4_from_log
+
+
 def test_lever_files_and_older_raw_rows_do_not_replace_defaults():
     off = _throughput_doc(H100, train={"hopper": _train_row(1000.0, 999.0, "2026-12-15T00:00:00")})
     off["invocations"] = [{"flags": {"command_buffers": "0"}}]
