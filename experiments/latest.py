@@ -252,6 +252,7 @@ def table3_4_from_logs(texts, tasks=SEVEN):
     return {"table3_4_wall_s": earlier + max(last), "measured": True, "tasks_done": len(tasks),
             "calls": len(texts), "earlier_calls_wall_s": per_call,
             "per_task_wall_s": {t: w for t, (_, w) in done.items()},
+            "note": f"the sum of {len(texts)} calls' walls (later ones resumed): an upper bound",
             "basis": ("the sum of the chain's calls: each earlier call's own wall from its log, plus the last "
                       "call's longest task (all of a call's tasks started together); an upper bound on one "
                       "uninterrupted run's wall, since a resume reloads its programs and redoes up to one "
