@@ -1,7 +1,9 @@
 """Merge benchmark folders of one card into `benchmarks/latest.json` (+ a dated copy latest-<card>-<date>.json and .md).
 
     python -m experiments.latest benchmarks/nvidia-h100-2026-12-14-call1 benchmarks/... [out=benchmarks]
-        [device="NVIDIA H100 80GB HBM3"] [t34_log=PATH[,PATH...]]
+        [device="NVIDIA H100 80GB HBM3"] [t34_log=PATH[,PATH...]] [summary=yes|no]
+
+summary=no: write only the dated copy and its table, leaving latest.json (another card's) as it is.
 
 t34_log: a table3_4 bench log whose call's results file was lost, or the logs of a chain of calls
 in call order (each later call resumed the earlier one's checkpoints); Table 3.4's wall is then read
@@ -314,24 +316,27 @@ def markdown(out):
     return "\n".join(lines)
 
 
-def write(out, folder):
-    """latest.json, latest-<card>-<date>.json and .md in `folder`; returns the three paths."""
+def write(out, folder, summary=True):
+    """latest-<card>-<date>.json and .md in `folder`, and latest.json beside them unless `summary` is
+    False (a second card's file that should not replace the summary); returns the paths written."""
     os.makedirs(folder, exist_ok=True)
     text = json.dumps(out, indent=1, allow_nan=False)
     stem = os.path.join(folder, f"latest-{card_slug(out['device'])}-{out['date']}")
-    paths = (os.path.join(folder, "latest.json"), stem + ".json", stem + ".md")
-    atomic_write_text(paths[0], text)
-    atomic_write_text(paths[1], text)
-    atomic_write_text(paths[2], markdown(out))
+    paths = ((os.path.join(folder, "latest.json"),) if summary else ()) + (stem + ".json", stem + ".md")
+    for path in paths[:-1]:
+        atomic_write_text(path, text)
+    atomic_write_text(paths[-1], markdown(out))
     return paths
 
 
 def main(argv=None):
     args = list(sys.argv[1:] if argv is None else argv)
     opts = dict(a.split("=", 1) for a in args if "=" in a and not os.path.exists(a))
-    bad = sorted(set(opts) - {"out", "device", "t34_log"})
+    bad = sorted(set(opts) - {"out", "device", "t34_log", "summary"})
     if bad:
-        raise SystemExit(f"unknown option(s) {', '.join(bad)}; valid: out=, device=, t34_log=")
+        raise SystemExit(f"unknown option(s) {', '.join(bad)}; valid: out=, device=, t34_log=, summary=")
+    if opts.get("summary", "yes") not in ("yes", "no"):
+        raise SystemExit(f"summary={opts['summary']!r} is not one of: yes, no")
     sources = [a for a in args if a.split("=", 1)[0] not in opts]
     if not sources:
         raise SystemExit("give one or more benchmark folders or files")
@@ -346,7 +351,7 @@ def main(argv=None):
         out["table3_4_wall_s"] = out["table3_4"]["table3_4_wall_s"]
         out["table3_4_wall_s_measured"] = True
         out["missing"] = missing_keys(out)
-    paths = write(out, opts.get("out", "benchmarks"))
+    paths = write(out, opts.get("out", "benchmarks"), summary=opts.get("summary", "yes") == "yes")
     print(markdown(out))
     print("wrote " + ", ".join(paths))
 

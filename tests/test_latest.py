@@ -104,10 +104,14 @@ def test_cli_writes_three_files_and_skips_its_own_output(tmp_path):
     latest.main([str(src), str(out), f"out={out}"])  # its own files among the sources: skipped
     with open(out / "latest.json") as f:
         assert json.load(f)["sources"] == doc["sources"]
+    other = tmp_path / "other"
+    latest.main([str(src), f"out={other}", "summary=no"])  # a second card's file: latest.json not written
+    assert sorted(os.listdir(other)) == files[:2]
 
 
 @pytest.mark.parametrize("args, message", [(["nowhere"], "no such benchmark folder"),
-                                           (["out=x", "colour=red"], "unknown option.*colour")])
+                                           (["out=x", "colour=red"], "unknown option.*colour"),
+                                           (["x", "summary=maybe"], "summary='maybe' is not one of: yes, no")])
 def test_cli_bad_input_exits_2(tmp_path, args, message):
     proc = subprocess.run([sys.executable, "-m", "experiments.latest", *args], capture_output=True, text=True,
                           cwd=os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
