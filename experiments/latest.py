@@ -230,7 +230,7 @@ def table3_4_from_logs(texts, tasks=SEVEN):
     to one checkpoint chunk. One log: `table3_4_from_log`. Else SystemExit naming what is lacking."""
     if len(texts) == 1:
         return table3_4_from_log(texts[0], tasks)
-    done, earlier = {}, 0.0
+    done, per_call = {}, []
     for i, text in enumerate(texts):
         kept = {m.group(1) for line in text.splitlines() if (m := _KEPT.match(line))}
         ran = tuple(t for t in tasks if t not in kept and t not in done)
@@ -239,19 +239,17 @@ def table3_4_from_logs(texts, tasks=SEVEN):
             if rc == 0:
                 done[t] = (i, wall)
         if i < len(texts) - 1:
-            own = _call_wall(text)
-            if own is None:
+            per_call.append(_call_wall(text))
+            if per_call[-1] is None:
                 raise SystemExit(f"log {i + 1} of {len(texts)} states no wall of its own (no 'measured wall of "
                                  "this invocation' or 'hard_seconds reached at' line)")
-            earlier += own
     lacking = [t for t in tasks if t not in done]
     if lacking:
         raise SystemExit(f"logs do not give Table 3.4's wall: unfinished or failed {lacking}")
     last = [w for i, w in done.values() if i == len(texts) - 1]
     if not last:
         raise SystemExit("the last log finished no task: its wall is not Table 3.4's end")
-    per_call = [_call_wall(t) for t in texts[:-1]]
-    return {"table3_4_wall_s": earlier + max(last), "measured": True, "tasks_done": len(tasks),
+    return {"table3_4_wall_s": sum(per_call) + max(last), "measured": True, "tasks_done": len(tasks),
             "calls": len(texts), "earlier_calls_wall_s": per_call,
             "per_task_wall_s": {t: w for t, (_, w) in done.items()},
             "note": f"the sum of {len(texts)} calls' walls (later ones resumed): an upper bound",
@@ -329,6 +327,14 @@ def write(out, folder, summary=True):
     return paths
 
 
+def _read_log(path):
+    """The text of one `t34_log=` file; SystemExit naming it when it is not there."""
+    if not os.path.isfile(path):
+        raise SystemExit(f"t34_log: no such log file {path!r}")
+    with open(path) as f:
+        return f.read()
+
+
 def main(argv=None):
     args = list(sys.argv[1:] if argv is None else argv)
     opts = dict(a.split("=", 1) for a in args if "=" in a and not os.path.exists(a))
@@ -342,11 +348,7 @@ def main(argv=None):
         raise SystemExit("give one or more benchmark folders or files")
     out = collect(load_sources(sources), opts.get("device"))
     if "t34_log" in opts and not out.get("table3_4_wall_s_measured"):  # a measured figure beats a projection
-        logs = opts["t34_log"].split(",")
-        texts = []
-        for path in logs:
-            with open(path) as f:
-                texts.append(f.read())
+        texts = [_read_log(path) for path in opts["t34_log"].split(",")]
         out["table3_4"] = dict(table3_4_from_logs(texts), source=opts["t34_log"])
         out["table3_4_wall_s"] = out["table3_4"]["table3_4_wall_s"]
         out["table3_4_wall_s_measured"] = True

@@ -104,6 +104,9 @@ def test_cli_writes_three_files_and_skips_its_own_output(tmp_path):
     latest.main([str(src), str(out), f"out={out}"])  # its own files among the sources: skipped
     with open(out / "latest.json") as f:
         assert json.load(f)["sources"] == doc["sources"]
+    with pytest.raises(SystemExit, match="no such log file 'no/such.log'"):  # nothing written either
+        latest.main([str(src), f"out={tmp_path / 'none'}", "t34_log=no/such.log"])
+    assert not (tmp_path / "none").exists()
     other = tmp_path / "other"
     latest.main([str(src), f"out={other}", "summary=no"])  # a second card's file: latest.json not written
     assert sorted(os.listdir(other)) == files[:2]
