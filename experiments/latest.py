@@ -234,8 +234,7 @@ def table3_4_from_logs(texts, tasks=SEVEN):
     for i, text in enumerate(texts):
         kept = {m.group(1) for line in text.splitlines() if (m := _KEPT.match(line))}
         ran = tuple(t for t in tasks if t not in kept and t not in done)
-        part = _finished_in(text, ran) if ran else {}
-        for t, (wall, rc) in part.items():
+        for t, (wall, rc) in _finished_in(text, ran).items():
             if rc == 0:
                 done[t] = (i, wall)
         if i < len(texts) - 1:
