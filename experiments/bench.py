@@ -570,7 +570,7 @@ def policy_actions(task, batch, steps, seed, train_iters):
     env = make_env(task, envs.DEFAULT_LS_ITERATIONS)
     trainer = make_trainer(static, env)
     hp = default_hparams("mmpo", eps=0.015, beta=None).as_arrays()
-    state = trainer.init(hp, jax.random.PRNGKey(seed))
+    state = jax.jit(trainer.init)(hp, jax.random.PRNGKey(seed))  # eager MJX reset: ~30 s on a CPU
     if train_iters > 0:
         state = _block(jax.jit(lambda st: trainer.run(st, hp, train_iters)[0])(state))
     policy, rms = state.algo.policy, state.collector.obs_rms

@@ -470,14 +470,18 @@ def test_random_actions_uniform_and_clipped_normal():
     assert n.min() == -1.0 and n.max() == 1.0 and abs(np.mean(np.abs(n) == 1.0) - 0.317) < 0.01
 
 
-def test_solver_mode_replays_trained_policy_actions(tmp_path):
+def test_solver_mode_replays_trained_policy_actions(tmp_path, monkeypatch):
     """solver_actions=policy: every setting replays one recorded action sequence of an MMPO policy
     (in [-1, 1], [steps, batch, A]); the library default's row is compared with brax's. (0 training
-    iterations here: the initial policy, to keep the test short; trainer.run is tested elsewhere.)"""
-    acts = bench.policy_actions("inverted_pendulum", 4, 6, 0, 0)
-    assert acts.shape == (6, 4, 1) and np.all(np.abs(acts) <= 1.0) and np.std(acts) > 0
+    iterations here: the initial policy, to keep the test short; trainer.run is tested elsewhere.)
+    The real policy_actions runs once, wrapped to keep what it returned."""
+    recorded, real = [], bench.policy_actions
+    monkeypatch.setattr(bench, "policy_actions", lambda *a: recorded.append((a, real(*a))) or recorded[-1][1])
     bench.main(["solver", "tasks=inverted_pendulum", "batch=4", "steps=6", "repeats=1", "ls_iterations=8",
                 "solver_actions=policy", "solver_train_iters=0", f"out={tmp_path}"])
+    [(args, acts)] = recorded
+    assert args == ("inverted_pendulum", 4, 6, 0, 0)
+    assert acts.shape == (6, 4, 1) and np.all(np.abs(acts) <= 1.0) and np.std(acts) > 0
     doc = json.loads(next(tmp_path.glob("*.json")).read_text())
     rows = doc["results"]
     assert [r["actions"] for r in rows] == ["policy", "policy"]
