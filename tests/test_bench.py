@@ -476,7 +476,12 @@ def test_solver_mode_replays_trained_policy_actions(tmp_path, monkeypatch):
     iterations here: the initial policy, to keep the test short; trainer.run is tested elsewhere.)
     The real policy_actions runs once, wrapped to keep what it returned."""
     recorded, real = [], bench.policy_actions
-    monkeypatch.setattr(bench, "policy_actions", lambda *a: recorded.append((a, real(*a))) or recorded[-1][1])
+
+    def spy(*args):
+        recorded.append((args, real(*args)))
+        return recorded[-1][1]
+
+    monkeypatch.setattr(bench, "policy_actions", spy)
     bench.main(["solver", "tasks=inverted_pendulum", "batch=4", "steps=6", "repeats=1", "ls_iterations=8",
                 "solver_actions=policy", "solver_train_iters=0", f"out={tmp_path}"])
     [(args, acts)] = recorded
