@@ -278,7 +278,8 @@ def _cell(x, fmt):
 
 
 def markdown(out):
-    """Short tables of the collected figures."""
+    """Short tables of the collected figures. Ratios get three decimals, so one just under issue 6's
+    0.85 bar (e.g. 0.848) does not print as 0.85."""
     lines = [f"# Benchmarks on {out['device']} (jax {out['jax_version']}, {out['date']})", "",
              "Training vs raw MJX stepping (same batch of environments, same card):", "",
              "| task | batch | raw steps/s | train steps/s | ratio | ms/step | train compile s |",
@@ -287,7 +288,7 @@ def markdown(out):
         r = out["tasks"].get(t)
         if r:
             lines.append(f"| {t} | {r.get('batch', '')} | {_cell(r.get('raw_sps'), ',.0f')} | "
-                         f"{_cell(r.get('train_sps'), ',.0f')} | {_cell(r.get('ratio'), '.2f')} | "
+                         f"{_cell(r.get('train_sps'), ',.0f')} | {_cell(r.get('ratio'), '.3f')} | "
                          f"{_cell(r.get('step_latency_ms'), '.2f')} | {_cell(r.get('compile_s'), '.1f')} |")
         else:
             lines.append(f"| {t} | not measured | | | | | |")
@@ -308,7 +309,8 @@ def markdown(out):
     t34 = out.get("table3_4")
     lines += ["", "Table 3.4 protocol wall time: " + (
         f"{out['table3_4_wall_s']:.0f} s ({'measured' if out.get('table3_4_wall_s_measured') else 'PROJECTED'})"
-        if "table3_4_wall_s" in out else "not measured") + (f"; {t34.get('note')}" if t34 and t34.get("note") else "")]
+        if "table3_4_wall_s" in out else "not measured") + (f"; {t34.get('note')}" if t34 and t34.get("note") else "")
+        + (f"; from {t34['source']}" if t34 and t34.get("source") else "")]
     lines += ["", "Missing: " + (", ".join(out["missing"]) if out["missing"] else "nothing"), ""]
     return "\n".join(lines)
 

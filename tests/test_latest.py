@@ -65,7 +65,7 @@ def test_collect_takes_newest_error_free_entries_and_lists_what_is_missing():
     assert "raw.swimmer.1" in out["missing"] and "raw.hopper.1" not in out["missing"]
     assert "table3_4_wall_s" in out["missing"] and "table3_4_wall_s" not in out
     md = latest.markdown(out)
-    assert "| hopper | 192 | 1,000 | 800 | 0.80 |" in md and "ratio ours / brax: 3.00" in md
+    assert "| hopper | 192 | 1,000 | 800 | 0.800 |" in md and "ratio ours / brax: 3.00" in md
 
 
 def test_table3_4_total_carries_its_measured_flag():
@@ -184,3 +184,16 @@ def test_capped_tasks_count_only_rows_at_their_cap():
     assert out["tasks"]["reacher"]["train_sps"] == 900.0 and out["tasks"]["reacher"]["source"] == "cap.json"
     assert "hopper" not in out["tasks"]
     assert "1" not in out["raw"]["reacher"] and out["raw"]["reacher"]["4096"]["sps"] == 5e5
+
+
+def test_markdown_keeps_a_ratio_just_under_the_bar_and_names_table3_4_source():
+    """0.848 must not print as 0.85 (issue 6's bar); Table 3.4's line names the log it came from."""
+    out = {"device": "NVIDIA H100 80GB HBM3", "jax_version": "0.11.2", "date": "2026-12-21", "raw": {},
+           "tasks": {"swimmer": {"batch": 192, "raw_sps": 1000.0, "train_sps": 848.0, "ratio": 0.848,
+                                 "step_latency_ms": 2.0, "compile_s": 50.0}},
+           "table3_4_wall_s": 404.0, "table3_4_wall_s_measured": True,
+           "table3_4": {"table3_4_wall_s": 404.0, "measured": True, "source": "s5/call2-table3_4.log"},
+           "missing": []}
+    md = latest.markdown(out)
+    assert "| swimmer | 192 | 1,000 | 848 | 0.848 |" in md and "0.85 |" not in md
+    assert "Table 3.4 protocol wall time: 404 s (measured); from s5/call2-table3_4.log" in md
