@@ -1,4 +1,4 @@
-"""experiments.latest: merging benchmark folders of one card into latest.json (pure, synthetic files)."""
+"""experiments.bench.latest: merging benchmark folders of one card into latest.json (pure, synthetic files)."""
 
 import json
 import os
@@ -8,7 +8,7 @@ import sys
 
 import pytest
 
-from experiments import latest
+from experiments.bench import latest
 
 H100 = "NVIDIA H100 80GB HBM3"
 
@@ -74,8 +74,8 @@ def test_table3_4_total_carries_its_measured_flag():
     out = latest.collect([("t.json", _throughput_doc(H100, table3_4={"_total": total}))])
     assert out["table3_4_wall_s"] == 850.0 and out["table3_4_wall_s_measured"] is False
     assert "PROJECTED" in latest.markdown(out)
-    unknown = {"measured_wall_s": 297.7, "table3_4_wall_s": None, "wall_lower_bound_s": 297.7,
-               "measured": False, "measured_at": "2026-12-19T22:37:24"}  # a resume with no earlier walls
+    unknown = {"measured_wall_s": 297.7, "table3_4_wall_s": None, "resumed_tasks": ["a"],
+               "measured": False, "measured_at": "2026-12-19T22:37:24"}  # a resumed protocol: no figure
     out = latest.collect([("t.json", _throughput_doc(H100, table3_4={"_total": unknown}))])
     assert "table3_4_wall_s" not in out and "table3_4_wall_s" in out["missing"]
     assert "not measured" in latest.markdown(out)
@@ -91,7 +91,7 @@ def test_cards_are_never_mixed():
 
 
 def test_cli_writes_three_files_and_skips_its_own_output(tmp_path):
-    src, out = tmp_path / "call1", tmp_path / "bench"
+    src, out = tmp_path / "run", tmp_path / "bench"
     _write(src, "x-throughput.json", _throughput_doc(H100, train={"hopper": _train_row(10.0, 9.0, "t")}))
     _write(src, "latest.json", {"device": "ignored card"})  # a derived file: never a source
     latest.main([str(src), f"out={out}"])
@@ -116,7 +116,7 @@ def test_cli_writes_three_files_and_skips_its_own_output(tmp_path):
                                            (["out=x", "colour=red"], "unknown option.*colour"),
                                            (["x", "summary=maybe"], "summary='maybe' is not one of: yes, no")])
 def test_cli_bad_input_exits_2(tmp_path, args, message):
-    proc = subprocess.run([sys.executable, "-m", "experiments.latest", *args], capture_output=True, text=True,
+    proc = subprocess.run([sys.executable, "-m", "experiments.bench.latest", *args], capture_output=True, text=True,
                           cwd=os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
     assert proc.returncode == 2
     assert re.search(message, proc.stderr), proc.stderr
@@ -137,25 +137,6 @@ def test_table3_4_wall_from_a_log_only_when_all_tasks_ran_at_once():
         latest.table3_4_from_log("\n".join(failed), tasks)
 
 
-def test_table3_4_wall_from_a_chain_of_logs_adds_the_earlier_calls():
-    tasks = ("a", "b")
-    first = ["table3_4: started a (1 running)", "table3_4: started b (2 running)",
-             "table3_4: a finished in 134 s (rc 0)", "hard_seconds reached at 575 s while running nothing; process ended"]
-    second = ["table3_4: started a (1 running)", "table3_4: started b (2 running)",
-              "table3_4: a was finished by an earlier call; its row is kept", "table3_4: b finished in 298 s (rc 0)",
-              "table3_4_wall_s = 297.7 s (PROJECTED (not measured); ...); measured wall of this invocation 297.7 s"]
-    total = latest.table3_4_from_logs(["\n".join(first), "\n".join(second)], tasks)
-    assert total["table3_4_wall_s"] == 575.0 + 298.0 and total["calls"] == 2
-    assert total["earlier_calls_wall_s"] == [575.0] and total["per_task_wall_s"] == {"a": 134.0, "b": 298.0}
-    with pytest.raises(SystemExit, match="log 1 of 2 states no wall"):  # the first call's end is unknown
-        latest.table3_4_from_logs(["\n".join(first[:3]), "\n".join(second)], tasks)
-    with pytest.raises(SystemExit, match="unfinished or failed \\['b'\\]"):  # b failed in the resume too
-        latest.table3_4_from_logs(["\n".join(first), "\n".join(second[:3] + ["table3_4: b finished in 9 s (rc 1)"])],
-                                  tasks)
-    assert latest.table3_4_from_logs(["\n".join(first[:2] + [first[2], "table3_4: b finished in 404 s (rc 0)"])],
-                                     tasks)["table3_4_wall_s"] == 404.0  # one log: table3_4_from_log
-
-
 def test_lever_files_and_older_raw_rows_do_not_replace_defaults():
     off = _throughput_doc(H100, train={"hopper": _train_row(1000.0, 999.0, "2026-12-15T00:00:00")})
     off["invocations"] = [{"flags": {"command_buffers": "0"}}]
@@ -169,7 +150,7 @@ def test_lever_files_and_older_raw_rows_do_not_replace_defaults():
 
 def test_capped_tasks_count_only_rows_at_their_cap():
     """envs.DEFAULT_SOLVER_ITERATIONS: a reacher row counts when its recorded opt has the cap; a
-    newer row at brax's 100 (a peer of the cap, or a file from before it) is not the default."""
+    newer row at brax's 100 (a peer of the cap) is not the default."""
     cap = {"iterations": 2, "ls_iterations": 8}
     docs = [("cap.json", _throughput_doc(H100, train={
                 "reacher": _train_row(1000.0, 900.0, "2026-12-20T01:00:00", solver_iterations=2, opt=cap),
@@ -187,13 +168,13 @@ def test_capped_tasks_count_only_rows_at_their_cap():
 
 
 def test_markdown_keeps_a_ratio_just_under_the_bar_and_names_table3_4_source():
-    """0.848 must not print as 0.85 (issue 6's bar); Table 3.4's line names the log it came from."""
+    """0.848 must not print as 0.85; Table 3.4's line names the log it came from."""
     out = {"device": "NVIDIA H100 80GB HBM3", "jax_version": "0.11.2", "date": "2026-12-21", "raw": {},
            "tasks": {"swimmer": {"batch": 192, "raw_sps": 1000.0, "train_sps": 848.0, "ratio": 0.848,
                                  "step_latency_ms": 2.0, "compile_s": 50.0}},
            "table3_4_wall_s": 404.0, "table3_4_wall_s_measured": True,
-           "table3_4": {"table3_4_wall_s": 404.0, "measured": True, "source": "s5/call2-table3_4.log"},
+           "table3_4": {"table3_4_wall_s": 404.0, "measured": True, "source": "t34/table3_4.log"},
            "missing": []}
     md = latest.markdown(out)
     assert "| swimmer | 192 | 1,000 | 848 | 0.848 |" in md and "0.85 |" not in md
-    assert "Table 3.4 protocol wall time: 404 s (measured); from s5/call2-table3_4.log" in md
+    assert "Table 3.4 protocol wall time: 404 s (measured); from t34/table3_4.log" in md

@@ -1,31 +1,27 @@
-"""Merge benchmark folders of one card into `benchmarks/latest.json` (+ a dated copy latest-<card>-<date>.json and .md).
+"""One card's benchmark figures in one file: `<out>/latest.json`, plus a dated copy
+`latest-<card>-<date>.json` and its markdown table `.md`.
 
-    python -m experiments.latest benchmarks/nvidia-h100-2026-12-14-call1 benchmarks/... [out=benchmarks]
-        [device="NVIDIA H100 80GB HBM3"] [t34_log=PATH[,PATH...]] [summary=yes|no]
+    python -m experiments.bench.latest FOLDER_OR_FILE... [out=benchmarks] [device="NVIDIA H100 80GB HBM3"]
+        [t34_log=LOG] [summary=yes|no]
 
-summary=no: write only the dated copy and its table, leaving latest.json (another card's) as it is.
-
-t34_log: a table3_4 bench log whose call's results file was lost, or the logs of a chain of calls
-in call order (each later call resumed the earlier one's checkpoints); Table 3.4's wall is then read
-from their lines when no source has a measured `_total` (see `table3_4_from_log`,
-`table3_4_from_logs`).
-
-The GPU calls of a session each write a folder (`experiments.bench` output: `<card>-throughput.json`
-from the train / brax_ppo / table3_4 modes, `<card>-<date>.json` from the raw mode). This gathers,
-for one card, the newest error-free entry of every task and section into the schema issue 6 asks
-for:
+Reads every `experiments.bench` results file under the given folders (`<card>-throughput.json` of
+the train / brax_ppo / table3_4 modes, `<card>-<date>.json` of the raw mode) and keeps, per task and
+section, the newest error-free entry measured at the library's defaults:
 
     device, date, jax_version, sources
     tasks.<task>: batch, raw_sps, train_sps, ratio, compile_s, step_latency_ms (+ first-call times)
-    raw.<task>.<batch>: sps, step_latency_ms, compile_s (the raw table at the library's defaults)
+    raw.<task>.<batch>: sps, step_latency_ms, compile_s
     brax_ppo.halfcheetah.sps            brax's PPO trainer, brax's own solver settings
     brax_ppo_ls8.halfcheetah.sps        brax's PPO trainer, this library's ls_iterations=8 on its env
     ours_ppo_same_config.halfcheetah.sps
     table3_4_wall_s (+ table3_4: the bench's total row, measured or labelled a projection)
-    missing: the required keys no source had (never filled in by hand)
+    missing: the keys no source provided (never filled in by hand)
 
-Files from different cards are never mixed: several cards among the sources is an error unless
-`device=` picks one. Writes are atomic (tmp file + rename).
+t34_log: an `experiments.bench table3_4` log whose results file is not among the sources; Table
+3.4's wall is then read from its printed lines (`table3_4_from_log`) unless a source has a measured
+`_total`. summary=no writes only the dated copy and its table, leaving latest.json (another card's)
+as it is. Files from different cards are never mixed: several cards among the sources is an error
+unless `device=` picks one. Writes are atomic.
 """
 
 from __future__ import annotations
@@ -37,7 +33,6 @@ import os
 import re
 import sys
 
-from experiments.cli import run
 from experiments.files import atomic_write_text, card_slug
 
 REQUIRED_TASK_KEYS = ("raw_sps", "train_sps", "batch", "compile_s", "step_latency_ms")
@@ -85,10 +80,9 @@ def _newer(entry, old):
 
 
 def _default_solver(task, row) -> bool:
-    """The row's env had the library's solver iterations as they stand now: the cap of
+    """The row's env had the library's current solver iterations: the cap of
     envs.DEFAULT_SOLVER_ITERATIONS (read from the row's recorded `opt`) on the tasks that have one,
-    brax's (no explicit value) on the others. Rows of capped tasks at brax's value, measured before
-    the caps existed, are then not the library's default any more."""
+    brax's (no explicit value) on the others."""
     from mmpo_jax.envs import DEFAULT_SOLVER_ITERATIONS
 
     if task in DEFAULT_SOLVER_ITERATIONS:
@@ -119,7 +113,7 @@ def collect(docs, device=None):
         raise SystemExit(f"sources hold {len(cards)} cards ({', '.join(cards) or 'none'}); pick one with device=")
     card = cards[0]
     docs = [(p, d) for p, d in docs if device_of(d) == card]
-    out = {"device": card, "collected_by": "experiments.latest", "sources": [p for p, _ in docs],
+    out = {"device": card, "collected_by": "experiments.bench.latest", "sources": [p for p, _ in docs],
            "tasks": {}, "raw": {}}
     jax_versions, dates = set(), set()
     for path, doc in docs:
@@ -175,7 +169,7 @@ _FINISHED = re.compile(r"^table3_4: (\S+) finished in ([0-9.]+) s \(rc (-?\d+)\)
 
 def _finished_in(text, tasks):
     """{task: (wall_s, rc)} of `tasks` in one bench log; SystemExit when one of them started after
-    another task had finished (they did not all run at once, so walls do not add up to a call's)."""
+    another task had finished (they did not all run at once, so the longest wall is not the protocol's)."""
     started, finished, first_finish = [], {}, None
     for i, line in enumerate(text.splitlines()):
         if m := _STARTED.match(line):
@@ -190,8 +184,8 @@ def _finished_in(text, tasks):
 
 
 def table3_4_from_log(text, tasks=SEVEN):
-    """Table 3.4's wall time from an `experiments.bench table3_4` log (its printed lines), for when
-    the results file of that call was lost. Only when every Table 3.4 task started before any sweep
+    """Table 3.4's wall time from an `experiments.bench table3_4` log (its printed lines), for a run
+    whose results file is not among the sources. Only when every Table 3.4 task started before any sweep
     finished (all ran at once) is the longest task's wall the protocol's wall; else SystemExit.
     Returns the `_total`-like dict (measured from the first sweep's start)."""
     finished = _finished_in(text, tasks)
@@ -205,61 +199,8 @@ def table3_4_from_log(text, tasks=SEVEN):
                       "the bench's own MPS setup before it not included)")}
 
 
-_CALL_END = (re.compile(r"measured wall of this invocation ([0-9.]+) s"),
-             re.compile(r"^hard_seconds reached at ([0-9.]+) s"))
-_KEPT = re.compile(r"^table3_4: (\S+) was finished by an earlier call")
-
-
-def _call_wall(text):
-    """A bench log's own wall: its "measured wall of this invocation" line, else the time its
-    `hard_seconds` stop printed (whole seconds); None when the log states neither."""
-    for pattern in _CALL_END:
-        found = [float(m.group(1)) for line in text.splitlines() if (m := pattern.search(line))]
-        if found:
-            return found[-1]
-    return None
-
-
-def table3_4_from_logs(texts, tasks=SEVEN):
-    """Table 3.4's wall from the logs of a chain of `experiments.bench table3_4` calls on one runs_dir
-    (`texts` in call order; each later call resumed the earlier one's checkpoints), for when the chain's
-    results file lost the earlier walls. Every task must finish (rc 0) in some call, and within each
-    call every task it ran must start before any finished (as `table3_4_from_log` asks of one log).
-    The wall is the sum of the earlier calls' own walls (`_call_wall`) plus the last call's longest
-    task: an upper bound on one uninterrupted run, since a resume reloads its programs and redoes up
-    to one checkpoint chunk. One log: `table3_4_from_log`. Else SystemExit naming what is lacking."""
-    if len(texts) == 1:
-        return table3_4_from_log(texts[0], tasks)
-    done, per_call = {}, []
-    for i, text in enumerate(texts):
-        kept = {m.group(1) for line in text.splitlines() if (m := _KEPT.match(line))}
-        ran = tuple(t for t in tasks if t not in kept and t not in done)
-        for t, (wall, rc) in _finished_in(text, ran).items():
-            if rc == 0:
-                done[t] = (i, wall)
-        if i < len(texts) - 1:
-            per_call.append(_call_wall(text))
-            if per_call[-1] is None:
-                raise SystemExit(f"log {i + 1} of {len(texts)} states no wall of its own (no 'measured wall of "
-                                 "this invocation' or 'hard_seconds reached at' line)")
-    lacking = [t for t in tasks if t not in done]
-    if lacking:
-        raise SystemExit(f"logs do not give Table 3.4's wall: unfinished or failed {lacking}")
-    last = [w for i, w in done.values() if i == len(texts) - 1]
-    if not last:
-        raise SystemExit("the last log finished no task: its wall is not Table 3.4's end")
-    return {"table3_4_wall_s": sum(per_call) + max(last), "measured": True, "tasks_done": len(tasks),
-            "calls": len(texts), "earlier_calls_wall_s": per_call,
-            "per_task_wall_s": {t: w for t, (_, w) in done.items()},
-            "note": f"the sum of {len(texts)} calls' walls (later ones resumed): an upper bound",
-            "basis": ("the sum of the chain's calls: each earlier call's own wall from its log, plus the last "
-                      "call's longest task (all of a call's tasks started together); an upper bound on one "
-                      "uninterrupted run's wall, since a resume reloads its programs and redoes up to one "
-                      "checkpoint chunk")}
-
-
 def missing_keys(out):
-    """Required keys (issue 6) that the collected sources did not provide."""
+    """The required keys the collected sources did not provide."""
     miss = []
     for t in SEVEN:
         lack = [k for k in REQUIRED_TASK_KEYS if k not in out["tasks"].get(t, {})]
@@ -278,8 +219,7 @@ def _cell(x, fmt):
 
 
 def markdown(out):
-    """Short tables of the collected figures. Ratios get three decimals, so one just under issue 6's
-    0.85 bar (e.g. 0.848) does not print as 0.85."""
+    """Short tables of the collected figures. Ratios get three decimals (0.848 does not print as 0.85)."""
     lines = [f"# Benchmarks on {out['device']} (jax {out['jax_version']}, {out['date']})", "",
              "Training vs raw MJX stepping (same batch of environments, same card):", "",
              "| task | batch | raw steps/s | train steps/s | ratio | ms/step | train compile s |",
@@ -349,8 +289,7 @@ def main(argv=None):
         raise SystemExit("give one or more benchmark folders or files")
     out = collect(load_sources(sources), opts.get("device"))
     if "t34_log" in opts and not out.get("table3_4_wall_s_measured"):  # a measured figure beats a projection
-        texts = [_read_log(path) for path in opts["t34_log"].split(",")]
-        out["table3_4"] = dict(table3_4_from_logs(texts), source=opts["t34_log"])
+        out["table3_4"] = dict(table3_4_from_log(_read_log(opts["t34_log"])), source=opts["t34_log"])
         out["table3_4_wall_s"] = out["table3_4"]["table3_4_wall_s"]
         out["table3_4_wall_s_measured"] = True
         out["missing"] = missing_keys(out)
@@ -360,7 +299,9 @@ def main(argv=None):
 
 
 def cli():
-    """`python -m experiments.latest`: bad input exits with status 2 (experiments.cli)."""
+    """Bad input exits with status 2 (experiments.cli)."""
+    from experiments.cli import run
+
     run(main)
 
 
