@@ -181,7 +181,7 @@ class Checkpointer:
         for t, r in zip(jax.tree.leaves(target), jax.tree.leaves(tree)):
             if np.shape(t) != np.shape(r):
                 raise CheckpointError(f"checkpoint {where}: leaf shape {np.shape(r)} != expected {np.shape(t)}")
-        info = meta.get("info", {})  # checkpoints written before `info` existed have none
+        info = meta.get("info", {})  # a checkpoint without `info` has none
         self.restored_info = info if isinstance(info, dict) else {}
         return step, tree
 

@@ -4,8 +4,9 @@ With XLA's loop command buffers (`xla_flags.LOOP_COMMAND_BUFFERS`) a `while` loo
 kernels runs as one CUDA graph with a conditional node. XLA (jax 0.11.2) turns a dynamic-update-slice
 or dynamic-slice that only copies (a scan stacking a value it did not compute in the same fusion,
 a scan slicing a minibatch for a matmul) into an async copy start/done pair, and a loop holding such
-a pair runs host-driven: one graph launch and one condition read-back per trip (`benchmarks/README.md`,
-ninth session: the rollout, GAE, minibatch and epoch loops of MMPO training on an H100 and an H200).
+a pair runs host-driven: one graph launch and one condition read-back per trip (the rollout, GAE,
+minibatch and epoch loops of training would; `experiments.bench`'s train rows list the loops that
+still hold async copies).
 
 `opaque(zero, tree)` returns the same bits through an XOR with `zero`, an int32 that is 0 at run time
 but unknown to the compiler (`runtime_zero`), so the slice or its update is fused with a (no-op)

@@ -8,7 +8,7 @@ Every task is wrapped in one `Env` type with the same pure interface, for ONE en
     state, res = env.step(state, action)     # action in [-1, 1]^action_size (clipped by the caller)
     res.reward, res.terminated, res.truncated, res.final_obs
 
-Conventions (SPEC sections 7 and 8):
+Conventions:
 - Time limit and auto-reset are implemented here, not with brax's EpisodeWrapper /
   AutoResetWrapper (the latter restores a cached first state, so every episode of one env would
   start identically). Every episode starts from a freshly sampled initial state: each step splits
@@ -60,7 +60,7 @@ NAMES = (
 )
 TOY_NAMES = ("point_mass",)
 
-# SPEC section 8: gym's limits; Reacher-v2 has 50, the others 1000.
+# gym's time limits: Reacher-v2 has 50 steps, the others 1000.
 DEFAULT_EPISODE_LENGTH = {name: 1000 for name in NAMES}
 DEFAULT_EPISODE_LENGTH["reacher"] = 50
 DEFAULT_EPISODE_LENGTH["point_mass"] = 50
@@ -221,8 +221,7 @@ def batched_step(env: "Env"):
     flat batch: under `vmap` the [R, N, ...] states are reshaped to [R * N, ...], stepped by one
     `vmap(env.step)` and reshaped back (`jax.custom_batching.custom_vmap`; nested vmaps flatten
     recursively). Same per-environment arithmetic as nested vmaps, which batch every MJX op over two
-    leading axes; on an H100 (benchmarks/, eighth session) training ran at the same speed and its
-    program compiled 19-32% faster.
+    leading axes, and the flat program compiles faster.
 
     (states [N], actions [N, A]) -> (states [N], StepResult [N])."""
 
@@ -347,9 +346,9 @@ class PointMass(Env):
 
 DEFAULT_LS_ITERATIONS = 8
 """MJX line-search iterations used by `make` unless told otherwise. brax's MJX models keep MuJoCo's
-50; with 8, fixed-action trajectories of the seven tasks were bit-identical on CPU (walker2d within
-4.2e-7, `benchmarks/cpu-2026-12-13-solver.md`; `tests/test_envs.py` checks hopper and walker2d) and
-an H200 stepped hopper at batch 4096 3.3x faster (`benchmarks/`)."""
+50; with 8, fixed-action trajectories of the seven tasks agree with brax's to rounding
+(`benchmarks/cpu-2026-12-13-solver/`; `tests/test_envs.py` checks hopper and walker2d) at a fraction
+of the step latency."""
 
 
 DEFAULT_SOLVER_ITERATIONS = {"inverted_pendulum": 1, "reacher": 2, "swimmer": 3}
@@ -357,16 +356,11 @@ DEFAULT_SOLVER_ITERATIONS = {"inverted_pendulum": 1, "reacher": 2, "swimmer": 3}
 keep brax's: 4 on hopper, walker2d and halfcheetah, 100 on inverted_double_pendulum, which showed
 no such gap). brax gives IP and Reacher 100 and Swimmer 8. MJX's batched solver loop runs until
 the slowest env of the batch converges, and trained policies drive a few envs into joint limits
-where it takes 2-5 iterations; the caps remove that wait. Measured (`benchmarks/README.md`,
-twenty-sixth and twenty-seventh sessions):
-- an H200 at 48 runs x 4 envs, training vs raw stepping: IP 0.76 -> 0.90, Reacher 0.84 -> 0.88,
-  Swimmer 0.81 -> 0.86 (issue 6's ratio; Swimmer at 2 gave 0.95, at 4 0.81);
-- CPU, Table 3.4 at 12 runs x 1e6 steps: Reacher at 2 (and IP at 2) trained bit-identically to
-  brax's setting; IP at 1 kept the final returns within their seed spread;
-- CPU, a trained policy's actions replayed open-loop over 32 envs x 1000 steps, against the change
-  that moving every action by 1e-6 gives under brax's setting (the yardstick): Reacher
-  bit-identical; IP within the yardstick (1.03 vs 1.11 in q); Swimmer at 3 within 5.3e-4 in q and
-  0.002 in return, inside the yardstick's 0.0065 / 0.013 (at 2: 0.0375 / 0.19, outside it, hence 3).
+where it takes 2-5 iterations; the caps remove that wait. The evidence:
+- training vs raw stepping at a cap and at brax's setting: `benchmarks/nvidia-h200-2026-12-20-solver-caps/`;
+- Table 3.4's returns at a cap against brax's setting (Reacher and IP at 2 bit-identical, IP at 1 and
+  Swimmer within the seed spread): `benchmarks/cpu-2026-12-20-solver-caps-returns/`;
+- a trained policy's actions replayed under the caps: `benchmarks/cpu-2026-12-20-solver-policy/`.
 `make(name, solver_iterations=None)` keeps brax's value."""
 
 
@@ -379,14 +373,10 @@ child processes) can switch without new arguments."""
 DEFAULT_CHOLESKY = {name: "unrolled" for name in NAMES} | {"halfcheetah": "jax", "point_mass": "jax"}
 """`make`'s per-task `cholesky` when neither the argument nor $MMPO_JAX_CHOLESKY says otherwise.
 
-"unrolled" where a GPU measured it faster. H100 (jax 0.11.2, one call, batch 192 = 12 runs x 16 envs,
-`benchmarks/nvidia-h100-2026-12-16-s9-chol/`), raw env steps/s jax -> unrolled and MMPO training
-env steps/s jax -> unrolled: inverted_pendulum 169,764 -> 306,787 and 137,019 -> 196,212;
-inverted_double_pendulum 167,237 -> 271,265 and 114,895 -> 174,508; reacher 120,552 -> 189,375 and
-92,334 -> 123,488; swimmer 58,128 -> 83,824 and 42,639 -> 56,808; hopper 38,267 -> 48,603 and
-35,045 -> 40,813. H200, raw at batch 192: walker2d 30,166 -> 35,998. halfcheetah keeps "jax": no GPU
-measurement finished, and CPU timings of it disagreed (2-core CPU: 42% slower unrolled in the
-eighth session, 15% faster in the ninth). point_mass has no MJX."""
+"unrolled" where a GPU ran raw stepping and training faster with it
+(`benchmarks/nvidia-h100-2026-12-16-cholesky/`: inverted_pendulum, inverted_double_pendulum, reacher,
+swimmer, hopper; walker2d uses it too). halfcheetah keeps "jax", for which no GPU comparison exists.
+point_mass has no MJX."""
 
 
 def resolve_cholesky(name: str, cholesky: str | None = None) -> str:

@@ -1,4 +1,4 @@
-"""Final-score protocol (Sec. 3.4.3, SPEC section 9) and the uniform-random baseline.
+"""Final-score protocol (Sec. 3.4.3) and the uniform-random baseline.
 
 `static.eval_episodes` (20) episodes of the final policy per run, with sampled actions (the thesis'
 protocol) and with the mean action, reported apart; each episode is one full episode from a fresh

@@ -3,10 +3,9 @@
 Why: MJX factors the joint-space inertia M (nv x nv, nv = 2..9 for the thesis' tasks) with
 `jax.scipy.linalg.cho_factor` / `cho_solve` in every step and every reset (7 factorisations and
 14 triangular solves per `Env.step`, the auto-reset's forward pass and the Newton solver's Hessian
-included). On a GPU each of those is a cuSOLVER / cuBLAS batched call: an H100 profile of one steady
-training call on InvertedDoublePendulum (`benchmarks/nvidia-h100-2026-12-16-s8-profile/`) spent ~30%
-of its kernel time in them and their helpers (potrf, trsm, pointer-array setup, small copies), each a
-separate launch. Written out entry by entry (the textbook column algorithm, n^3/6 multiply-adds for
+included). On a GPU each of those is a cuSOLVER / cuBLAS batched call, with helpers (potrf, trsm,
+pointer-array setup, small copies), each a separate launch: a large share of a training call's kernel
+time (`benchmarks/nvidia-h100-2026-12-16-profile/`). Written out entry by entry (the textbook column algorithm, n^3/6 multiply-adds for
 n <= MAX_UNROLLED) the same factor and solves are elementwise arithmetic on the vmapped batch, which
 XLA fuses into few kernels.
 

@@ -1,4 +1,4 @@
-"""Divergence-constrained trust-region step (Sec. 2.3.3, 4.2.2; SPEC section 5).
+"""Divergence-constrained trust-region step (Sec. 2.3.3, 4.2.2).
 
 Maximise the linearised surrogate ``g . d`` subject to ``0.5 d^T H d <= delta`` where H is the
 Hessian at theta_old of ``mean_t D(pi_old || pi_theta)`` (the Fisher matrix for any f with
@@ -96,7 +96,7 @@ def hessian_vector_product(fn: Callable[[PyTree], chex.Array], params: PyTree,
 
 
 def trust_region_step(g: PyTree, s: PyTree, Hs: PyTree, delta: chex.Numeric) -> PyTree:
-    """Full step ``d = sqrt(2 delta / (s^T H s)) s`` (SPEC section 5), so that 0.5 d^T H d = delta.
+    """Full step ``d = sqrt(2 delta / (s^T H s)) s``, so that 0.5 d^T H d = delta.
 
     Returns a zero step where ``s^T H s`` is not positive and finite (no curvature information) or
     where ``g . s <= 0`` (s is no ascent direction of the linearised surrogate), instead of NaN/inf.

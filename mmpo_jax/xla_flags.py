@@ -3,9 +3,8 @@
 MJX's constraint solver runs `while` loops (solver and line-search iterations) inside every env
 step, and the rollout is a `lax.scan` (another `while`). On a GPU each loop iteration otherwise
 returns to the host to test its condition and launch the body. With `WHILE` and `CONDITIONAL` in
-XLA's command buffers (CUDA graphs with conditional nodes) the loops run on the device. On an H200
-(`benchmarks/`), hopper at batch 4096 stepped 21.2 ms with these flags and brax's solver setting,
-~44 ms without (DESIGN.md's 84k steps/s); the flags change no arithmetic.
+XLA's command buffers (CUDA graphs with conditional nodes) the loops run on the device, without a
+host round trip per iteration; the flags change no arithmetic.
 
 Set `MMPO_JAX_COMMAND_BUFFERS=0` to leave XLA_FLAGS alone.
 """
@@ -20,9 +19,9 @@ NO_ASYNC_COPIES = f"--xla_disable_hlo_passes={','.join(ASYNC_COPY_PASSES)}"
 """Opt-in. XLA (jax 0.11.2) wraps a loop's pure-copy dynamic-(update-)slices, such as a scan stacking
 its outputs or taking a minibatch, in async start/done pairs, and a loop whose body holds one runs
 host-driven (`mmpo_jax.device_loops`, which removes most of them in the library's own loops). These
-passes are the two that create such pairs. Measured on an H200 (tenth session, MMPO training, batch
-192): on top of device_loops they remove the two async starts left in the minibatch loop, and the
-training rate moves by -2% to +2% (IP +2%): not worth a default."""
+passes are the two that create such pairs. On top of device_loops they remove the few async
+starts left (in the minibatch loop); the training rate does not change consistently, so they are
+not a default (`python -m experiments.bench train async_copies=0` measures them)."""
 OPT_OUT = "MMPO_JAX_COMMAND_BUFFERS"
 
 
