@@ -35,8 +35,12 @@ ALGO_DISPLAY = {"mmpo": "MMPO", "fppo": "f-PPO", "trpo": "TRPO", "ppo": "PPO-cli
 LABEL_KEYS = {"mmpo": ("eps", "beta"), "fppo": ("alpha",), "trpo": (), "ppo": (), "ppo_kl": ()}
 
 
-def fmt_value(v: Any) -> str:
-    """A hyperparameter value as the CLI spells it (`none` for beta=+inf)."""
+def fmt_value(v: Any, key: str | None = None) -> str:
+    """A hyperparameter value as the CLI spells it (`none` for beta=+inf, a selector's name)."""
+    from mmpo_jax.config import SELECTORS
+
+    if key in SELECTORS and v in (0, 1):
+        return SELECTORS[key][int(v)]
     if isinstance(v, float):
         if math.isinf(v) and v > 0:
             return "none"
@@ -57,7 +61,7 @@ def point_label(algo: str, hparams: dict[str, Any], shown: tuple[str, ...] = ())
     keys = [k for k in LABEL_KEYS.get(algo, ()) if k in hparams]
     keys += [k for k in shown if k not in keys and k in hparams]
     keys += [k for k in hparams if k not in keys]
-    parts = [f"{k}={fmt_value(hparams[k])}" for k in keys
+    parts = [f"{k}={fmt_value(hparams[k], k)}" for k in keys
              if not (k == "beta" and fmt_value(hparams[k]) == "none")]
     return f"{name} ({', '.join(parts)})" if parts else name
 
@@ -104,6 +108,16 @@ _TABLE_3_4 = {
     "walker2d": {_T34_MMPO: [3441.81, 548.96], _T34_ENT: [3130.32, 985.00]},
 }
 
+# Fig. 3.6's baselines as the thesis ran them, OpenAI baselines' MuJoCo scripts (docs/DESIGN_CHOICES.md):
+# trpo_mpi `run_mujoco` (32-32 tanh MlpPolicy; max_kl 0.01, cg_iters 10, cg_damping 0.1, vf_stepsize 1e-3,
+# vf_iters 5, T=1024, gamma 0.99, lambda 0.98: the trpo defaults of mmpo_jax.config) and ppo1 `run_mujoco`
+# (64-64 tanh; T=2048, 10 epochs of 64, lr 3e-4 and clip 0.2 linearly annealed, one Adam over the policy
+# and value losses with the value loss unweighted and no gradient clipping). Both used ppo1's observation
+# filter (clipped at +-5), raw rewards and advantages standardised per batch.
+BASELINES_TRPO = {"hidden": [32, 32], "activation": "tanh", "data": "ppo1"}
+BASELINES_PPO = {"activation": "tanh", "data": "ppo1", "anneal": True}
+BASELINES_PPO_HP = {"value_coef": 1.0, "max_grad_norm": math.inf}
+
 FPPO_ALPHAS = (-4.0, 5.0, -1.0, 2.0, 0.0, 1.0, 0.5)  # the order of Fig. 4.2's panels
 
 PRESETS: dict[str, Preset] = {
@@ -124,8 +138,8 @@ PRESETS: dict[str, Preset] = {
         name="fig3.6",
         description="MMPO+Ent (eps=0.02, beta=-0.003) vs TRPO vs PPO-clip: returns, entropy, KL (Figs. 3.6-3.8)",
         groups=(Group("mmpo", "mmpo", ({"eps": 0.02, "beta": -0.003},)),
-                Group("trpo", "trpo", ({},)),
-                Group("ppo", "ppo", ({},))),
+                Group("trpo", "trpo", ({},), static=dict(BASELINES_TRPO)),
+                Group("ppo", "ppo", (dict(BASELINES_PPO_HP),), static=dict(BASELINES_PPO))),
     ),
     "fig4.2": Preset(
         name="fig4.2",

@@ -43,12 +43,7 @@ GENERAL_KEYS = {
     "devices": "all (default: every local device) or a count: the runs (configs x seeds) are sharded over them; 1 = no sharding",
     "distributed": "auto (default), on or off: jax.distributed over several hosts, each training a block of the runs (docs/MULTI_GPU.md)",
 }
-INT_STATIC = ("num_envs", "steps_per_iter", "epochs", "minibatch_size", "total_steps", "cg_iters", "ls_steps",
-              "value_epochs", "value_minibatch", "eval_episodes", "learner_unroll")
-BOOL_STATIC = ("normalize_obs", "scale_reward", "anneal")
-CHOICE_STATIC = {"mmpo_update": ("sequential", "simultaneous"), "divergence": ("kl", "alpha"),
-                 "action_bounds": config.ACTION_BOUNDS}
-STATIC_KEYS = INT_STATIC + BOOL_STATIC + tuple(CHOICE_STATIC) + ("hidden", "episode_length", "solver_iterations")
+STATIC_KEYS = tuple(config.STATIC_KEYS)  # declared once, on the StaticConfig fields
 ALL_KEYS = tuple(GENERAL_KEYS) + STATIC_KEYS + HPARAM_NAMES
 # keys that do not change results: allowed to differ when a run directory is resumed
 NON_IDENTITY = ("out", "name", "checkpoint_every", "progress", "devices", "distributed")
@@ -141,15 +136,16 @@ def _parse_bool(key: str, s: str) -> bool:
 
 
 def _parse_static(key: str, s: str) -> Any:
-    if key in INT_STATIC:
+    kind, choices = config.STATIC_KEYS[key]
+    if kind == "int":
         return _parse_int(key, s)
-    if key in BOOL_STATIC:
+    if kind == "bool":
         return _parse_bool(key, s)
-    if key in CHOICE_STATIC:
-        if s not in CHOICE_STATIC[key]:
-            raise UsageError(f"{key}={s!r} is not valid; valid choices: {', '.join(CHOICE_STATIC[key])}")
+    if kind == "choice":
+        if s not in choices:
+            raise UsageError(f"{key}={s!r} is not valid; valid choices: {', '.join(choices)}")
         return s
-    if key == "hidden":
+    if kind == "widths":
         try:
             widths = tuple(int(w) for w in s.lower().split("x"))
         except ValueError:
@@ -157,7 +153,7 @@ def _parse_static(key: str, s: str) -> Any:
         if not widths or min(widths) <= 0:
             raise UsageError(f"hidden={s!r} is out of range; widths must be positive, e.g. 64x64")
         return list(widths)
-    if key in ("episode_length", "solver_iterations"):
+    if kind == "int_or_none":
         return None if s.lower() in ("none", "default") else _parse_int(key, s)
     raise AssertionError(key)
 
@@ -165,6 +161,12 @@ def _parse_static(key: str, s: str) -> Any:
 def _parse_hparam(key: str, s: str) -> float:
     if key == "beta" and s.lower() in ("none", "off", "inf", "n/a"):
         return math.inf
+    if key in config.SELECTORS:
+        names = config.SELECTORS[key]
+        if s in names:
+            return float(names.index(s))
+        if s not in ("0", "1"):
+            raise UsageError(f"{key}={s!r} is not valid; valid choices: {', '.join(names)} (or 0, 1)")
     try:
         v = float(s)
     except ValueError:
@@ -372,7 +374,7 @@ def describe(spec: SweepSpec) -> str:
                      f"({st.num_iterations} iterations of T={st.steps_per_iter}, N={st.num_envs} envs, "
                      f"M={st.epochs} epochs, K={st.minibatch_size})")
         for lab, p in zip(g.labels, g.points):
-            hp = ", ".join(f"{k}={presets_lib.fmt_value(p[k])}" for k in ALGO_HPARAMS[g.algo])
+            hp = ", ".join(f"{k}={presets_lib.fmt_value(p[k], k)}" for k in ALGO_HPARAMS[g.algo])
             lines.append(f"    - {lab}: {hp}")
     return "\n".join(lines)
 

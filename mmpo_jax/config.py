@@ -28,8 +28,18 @@ class ConfigError(ValueError):
 
 
 ACTION_BOUNDS = ("clip", "simulator")
+ACTIVATIONS = ("relu", "tanh")
+MEAN_OUTPUTS = ("linear", "tanh")
+DATA_HANDLING = ("vecnormalize", "ppo1")
 # StaticConfig fields added after runs were first checkpointed, with the value those runs implicitly had.
-ADDED_FIELDS = {"action_bounds": "clip", "learner_unroll": 1, "solver_iterations": None}
+ADDED_FIELDS = {"action_bounds": "clip", "learner_unroll": 1, "solver_iterations": None, "activation": "relu",
+                "mean_output": "linear", "data": "vecnormalize"}
+
+
+def _key(kind: str, choices: tuple[str, ...] = ()):
+    """A StaticConfig field that is also a sweep key: `kind` is how the CLI parses it ("int": a
+    positive integer, "bool", "choice" of `choices`, "widths": e.g. 64x64, "int_or_none")."""
+    return lambda default: dataclasses.field(default=default, metadata={"cli": kind, "choices": choices})
 
 
 @dataclasses.dataclass(frozen=True)
@@ -47,7 +57,16 @@ class StaticConfig:
       hidden: hidden layer widths of the policy-mean and value MLPs (Table 3.1: 64, 64).
       cg_iters, ls_steps: TRPO conjugate-gradient iterations and backtracking steps.
       value_epochs, value_minibatch: TRPO value-function fitting (SPEC section 5).
-      normalize_obs, scale_reward: VecNormalize-style data handling (SPEC section 7).
+      normalize_obs, scale_reward: running observation normalisation and return-based reward
+        scaling (docs/DESIGN_CHOICES.md).
+      activation: hidden-layer nonlinearity of both MLPs, "relu" (Table 3.1) or "tanh" (OpenAI
+        baselines' `mlp_policy`, which the TRPO and PPO baselines of Fig. 3.6 used).
+      mean_output: the policy mean's output layer, "linear" (Table 3.1) or "tanh" (bounded to
+        [-1, 1], as in the thesis author's public prototypes).
+      data: "vecnormalize" (observations clipped at +-10 after normalising, rewards scaled by the
+        running std of the discounted return, advantages normalised per minibatch) or "ppo1"
+        (OpenAI baselines ppo1 / trpo_mpi: observations clipped at +-5, raw rewards, advantages
+        normalised once per batch). "ppo1" turns reward scaling off whatever `scale_reward` says.
       mmpo_update: "sequential" (Algorithm 1: the KL step at the theta after the surrogate step)
         or "simultaneous" (both gradients at the same theta).
       divergence: TRPO's constraint, "kl" or "alpha" (the f-constrained variant).
@@ -68,26 +87,44 @@ class StaticConfig:
 
     algo: str = "mmpo"
     task: str = "inverted_pendulum"
-    num_envs: int = 16
-    steps_per_iter: int = 2048
-    epochs: int = 10
-    minibatch_size: int = 64
-    total_steps: int = 1_000_000
-    hidden: tuple[int, ...] = (64, 64)
-    cg_iters: int = 10
-    ls_steps: int = 10
-    value_epochs: int = 5
-    value_minibatch: int = 64
-    normalize_obs: bool = True
-    scale_reward: bool = True
-    mmpo_update: str = "sequential"
-    divergence: str = "kl"
-    anneal: bool = True
-    episode_length: int | None = None
-    eval_episodes: int = 20
-    action_bounds: str = "clip"
-    learner_unroll: int = 1
-    solver_iterations: int | None = None
+    num_envs: int = _key("int")(16)
+    steps_per_iter: int = _key("int")(2048)
+    epochs: int = _key("int")(10)
+    minibatch_size: int = _key("int")(64)
+    total_steps: int = _key("int")(1_000_000)
+    hidden: tuple[int, ...] = _key("widths")((64, 64))
+    cg_iters: int = _key("int")(10)
+    ls_steps: int = _key("int")(10)
+    value_epochs: int = _key("int")(5)
+    value_minibatch: int = _key("int")(64)
+    normalize_obs: bool = _key("bool")(True)
+    scale_reward: bool = _key("bool")(True)
+    mmpo_update: str = _key("choice", ("sequential", "simultaneous"))("sequential")
+    divergence: str = _key("choice", ("kl", "alpha"))("kl")
+    anneal: bool = _key("bool")(True)
+    episode_length: int | None = _key("int_or_none")(None)
+    eval_episodes: int = _key("int")(20)
+    action_bounds: str = _key("choice", ACTION_BOUNDS)("clip")
+    learner_unroll: int = _key("int")(1)
+    solver_iterations: int | None = _key("int_or_none")(None)
+    activation: str = _key("choice", ACTIVATIONS)("relu")
+    mean_output: str = _key("choice", MEAN_OUTPUTS)("linear")
+    data: str = _key("choice", DATA_HANDLING)("vecnormalize")
+
+    @property
+    def obs_clip(self) -> float:
+        """The bound of normalised observations: 10 (VecNormalize) or 5 (ppo1's observation filter)."""
+        return 5.0 if self.data == "ppo1" else 10.0
+
+    @property
+    def reward_scaling(self) -> bool:
+        """Rewards are scaled for learning: `scale_reward`, unless `data="ppo1"` (raw rewards)."""
+        return self.scale_reward and self.data != "ppo1"
+
+    @property
+    def batch_advantage_norm(self) -> bool:
+        """Advantages are normalised once over the whole batch (ppo1), not per minibatch."""
+        return self.data == "ppo1"
 
     @property
     def clip_actions(self) -> bool:
@@ -131,6 +168,11 @@ class Hyperparams:
     gamma, lam: discount and GAE lambda. clip: PPO clip range. delta: TRPO trust region.
     damping: CG damping. kl_target, beta_kl: PPO adaptive-KL target and initial coefficient.
     value_coef: PPO value-loss weight. max_grad_norm: PPO global gradient-norm clip.
+    lr_decay: MMPO and f-PPO learning-rate schedule (every Adam, the value Adam included): the rate at
+      training progress p in [0, 1) is lr * (1 - lr_decay * p); 0 keeps it constant, 1 decays it
+      linearly to 0 at the end of training (OpenAI baselines ppo1's `schedule='linear'`).
+    kl_direction: the direction of MMPO's KL ramp (Eq. 3.7), a 0/1 selector: 0 = KL(pi_theta || pi_old)
+      as the thesis writes it, 1 = KL(pi_old || pi_theta) as its code base computed it.
     """
 
     eps: Any = 0.015
@@ -148,6 +190,8 @@ class Hyperparams:
     beta_kl: Any = 1.0
     value_coef: Any = 0.5
     max_grad_norm: Any = 0.5
+    lr_decay: Any = 0.0
+    kl_direction: Any = 0.0
 
     def to_dict(self) -> dict[str, float]:
         return {f.name: float(getattr(self, f.name)) for f in dataclasses.fields(self)}
@@ -159,11 +203,14 @@ class Hyperparams:
 
 HPARAM_NAMES = tuple(f.name for f in dataclasses.fields(Hyperparams))
 STATIC_NAMES = tuple(f.name for f in dataclasses.fields(StaticConfig))
+# The StaticConfig fields a sweep may set, name -> (kind, choices), from the fields' declarations.
+STATIC_KEYS: dict[str, tuple[str, tuple[str, ...]]] = {
+    f.name: (f.metadata["cli"], f.metadata["choices"]) for f in dataclasses.fields(StaticConfig) if "cli" in f.metadata}
 
 # The hyperparameters each algorithm reads (the CLI rejects the others for that algorithm).
 ALGO_HPARAMS: dict[str, tuple[str, ...]] = {
-    "mmpo": ("eps", "beta", "lr", "lr_value", "gamma", "lam"),
-    "fppo": ("alpha", "beta_f", "lr", "lr_value", "gamma", "lam"),
+    "mmpo": ("eps", "beta", "lr", "lr_value", "lr_decay", "kl_direction", "gamma", "lam"),
+    "fppo": ("alpha", "beta_f", "lr", "lr_value", "lr_decay", "gamma", "lam"),
     "trpo": ("delta", "alpha", "damping", "lr_value", "gamma", "lam"),
     "ppo": ("lr", "clip", "gamma", "lam", "value_coef", "max_grad_norm"),
     "ppo_kl": ("lr", "kl_target", "beta_kl", "gamma", "lam", "value_coef", "max_grad_norm"),
@@ -178,8 +225,8 @@ _STATIC_DEFAULTS: dict[str, dict[str, Any]] = {
     "ppo_kl": dict(steps_per_iter=2048, epochs=10, minibatch_size=64, anneal=False),
 }
 _HPARAM_DEFAULTS: dict[str, dict[str, Any]] = {
-    "mmpo": dict(lr=3e-4, lr_value=3e-4, gamma=0.99, lam=0.95),
-    "fppo": dict(lr=3e-4, lr_value=3e-4, gamma=0.99, lam=0.95, beta_f=2.0),
+    "mmpo": dict(lr=3e-4, lr_value=3e-4, gamma=0.99, lam=0.95, lr_decay=1.0, kl_direction=0.0),
+    "fppo": dict(lr=3e-4, lr_value=3e-4, gamma=0.99, lam=0.95, beta_f=2.0, lr_decay=1.0),
     "trpo": dict(lr_value=1e-3, gamma=0.99, lam=0.98, delta=0.01, damping=0.1),
     "ppo": dict(lr=3e-4, gamma=0.99, lam=0.95, clip=0.2, value_coef=0.5, max_grad_norm=0.5),
     "ppo_kl": dict(lr=3e-4, gamma=0.99, lam=0.95, kl_target=0.01, beta_kl=1.0, value_coef=0.5,
@@ -250,8 +297,6 @@ def validate_static(cfg: StaticConfig) -> None:
         raise ConfigError(f"value_minibatch={cfg.value_minibatch} does not divide steps_per_iter={cfg.steps_per_iter}")
     if cfg.total_steps < cfg.steps_per_iter:
         raise ConfigError(f"total_steps={cfg.total_steps} is less than one iteration (steps_per_iter={cfg.steps_per_iter})")
-    if cfg.action_bounds not in ACTION_BOUNDS:
-        raise ConfigError(f"action_bounds={cfg.action_bounds!r}; valid choices: {', '.join(ACTION_BOUNDS)}")
     if not isinstance(cfg.learner_unroll, int) or cfg.learner_unroll < 1:
         raise ConfigError(f"learner_unroll={cfg.learner_unroll!r}; valid choices: an integer >= 1")
     if cfg.solver_iterations is not None:
@@ -261,10 +306,11 @@ def validate_static(cfg: StaticConfig) -> None:
         if cfg.task in envs.TOY_NAMES:
             raise ConfigError(f"solver_iterations={cfg.solver_iterations} is not valid for task {cfg.task!r}, "
                               f"which has no physics solver; valid choices: None, or a task of {', '.join(envs.NAMES)}")
-    if cfg.mmpo_update not in ("sequential", "simultaneous"):
-        raise ConfigError(f"mmpo_update={cfg.mmpo_update!r}; valid choices: sequential, simultaneous")
-    if cfg.divergence not in ("kl", "alpha"):
-        raise ConfigError(f"divergence={cfg.divergence!r}; valid choices: kl, alpha")
+    for name, (kind, choices) in STATIC_KEYS.items():
+        if kind == "choice" and getattr(cfg, name) not in choices:
+            raise ConfigError(f"{name}={getattr(cfg, name)!r}; valid choices: {', '.join(choices)}")
+        if kind == "bool" and not isinstance(getattr(cfg, name), bool):
+            raise ConfigError(f"{name}={getattr(cfg, name)!r}; valid choices: True, False")
 
 
 def _near_divisors(n: int, k: int) -> str:
@@ -290,7 +336,12 @@ _HP_RANGES: dict[str, tuple[Any, str]] = {
     "beta_kl": (lambda v: 0 < v < math.inf, "beta_kl > 0"),
     "value_coef": (lambda v: 0 <= v < math.inf, "value_coef >= 0"),
     "max_grad_norm": (lambda v: 0 < v, "max_grad_norm > 0 (inf: no clipping)"),
+    "lr_decay": (lambda v: 0 <= v <= 1, "0 <= lr_decay <= 1 (0: constant, 1: linear to 0)"),
+    "kl_direction": (lambda v: v in (0.0, 1.0), "kl_direction = new_old (0) or old_new (1)"),
 }
+
+# Traced 0/1 selectors: the names the CLI and the labels use for their values 0 and 1.
+SELECTORS: dict[str, tuple[str, str]] = {"kl_direction": ("new_old", "old_new")}
 
 
 def validate_hparam(name: str, value: float) -> None:

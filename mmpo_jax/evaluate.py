@@ -41,7 +41,8 @@ def run_episodes(env, act: Callable, key: jax.Array, num: int, clip_actions: boo
 def make_evaluate(static: StaticConfig, env=None, nets: Networks | None = None) -> Callable:
     """evaluate(train_state, key) -> {"sampled_return", "mean_action_return"} (means over episodes)."""
     env = env if env is not None else envs.for_static(static)
-    nets = nets if nets is not None else make_networks(env.observation_size, env.action_size, static.hidden)
+    nets = nets if nets is not None else make_networks(env.observation_size, env.action_size, static.hidden,
+                                                       static.activation, static.mean_output)
     n = static.eval_episodes
 
     def evaluate(state, key: jax.Array) -> dict:
@@ -49,7 +50,7 @@ def make_evaluate(static: StaticConfig, env=None, nets: Networks | None = None) 
 
         def act(obs, k):
             if static.normalize_obs:
-                obs = normalization.rms_normalize(rms, obs)
+                obs = normalization.rms_normalize(rms, obs, static.obs_clip)
             mean, log_std = nets.policy(policy, obs)
             sampled = gaussian_sample(k, mean, log_std)
             return jnp.concatenate([sampled[:n], mean[n:]], axis=0)  # first n sample, last n use the mean

@@ -21,7 +21,7 @@ class SurrogateInfo(NamedTuple):
 
 
 class KLConstraintInfo(NamedTuple):
-    kl: chex.Array  # mean_t KL(new || old)
+    kl: chex.Array  # mean_t KL in the ramp's direction
     active: chex.Array  # 1.0 where the ramp is active (kl > eps), else 0.0
 
 
@@ -78,14 +78,18 @@ def _check_policy_shapes(mean_new, log_std_new, mean_old, log_std_old):
     chex.assert_equal_shape_suffix([mean_new, log_std_new, log_std_old], 1)
 
 
-def mmpo_kl_loss(mean_new, log_std_new, mean_old, log_std_old, eps):
+def mmpo_kl_loss(mean_new, log_std_new, mean_old, log_std_old, eps, direction=0.0):
     """Eq. 3.7: ``L_KL = max(mean_t KL(pi_theta(.|s_t) || pi_old(.|s_t)) - eps, 0)``.
 
+    ``direction`` (a 0/1 selector, may be traced): 0 bounds KL(pi_theta || pi_old) as Eq. 3.7 writes
+    it, 1 bounds KL(pi_old || pi_theta), the direction the thesis' code base computed.
     Gradient exactly 0 while the constraint holds (mean KL <= eps), the KL's gradient otherwise.
-    Shapes: means [B, A], log_stds [A] or [B, A]; eps scalar.
+    Shapes: means [B, A], log_stds [A] or [B, A]; eps, direction scalars.
     """
     _check_policy_shapes(mean_new, log_std_new, mean_old, log_std_old)
-    kl = jnp.mean(divergences.gaussian_kl(mean_new, log_std_new, mean_old, log_std_old))
+    kl_new_old = jnp.mean(divergences.gaussian_kl(mean_new, log_std_new, mean_old, log_std_old))
+    kl_old_new = jnp.mean(divergences.gaussian_kl(mean_old, log_std_old, mean_new, log_std_new))
+    kl = jnp.where(jnp.asarray(direction) > 0.5, kl_old_new, kl_new_old)
     excess = kl - eps
     return ramp(excess), KLConstraintInfo(kl=kl, active=(excess > 0).astype(kl.dtype))
 

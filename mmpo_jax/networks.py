@@ -2,8 +2,10 @@
 
 Shapes: observations [..., obs_size]; actions [..., action_size]; `log_std` [action_size] is one
 state-independent vector (the thesis' Sigma), initialised to 0. Both networks are
-obs -> 64 -> ReLU -> 64 -> ReLU -> out with orthogonal initialisation (gain sqrt(2) on hidden layers,
-0.01 on the policy output and 1 on the value output, as OpenAI baselines, whose code the thesis ran).
+obs -> 64 -> ReLU -> 64 -> ReLU -> out (Table 3.1; `activation="tanh"` for OpenAI baselines'
+`mlp_policy`) with orthogonal initialisation (gain sqrt(2) on hidden layers, 0.01 on the policy output
+and 1 on the value output, as OpenAI baselines). The policy mean is the linear output (Table 3.1) or,
+with `mean_output="tanh"`, its tanh (bounded to [-1, 1], as in the thesis author's prototypes).
 """
 
 from __future__ import annotations
@@ -51,19 +53,24 @@ def orthogonal(scale: float = 1.0) -> Callable:
     return init
 
 
+_ACTIVATIONS = {"relu": nn.relu, "tanh": jnp.tanh}
+
+
 class MLP(nn.Module):
-    """Fully connected ReLU network with a linear output layer."""
+    """Fully connected network (ReLU or tanh hidden layers) with a linear output layer."""
 
     hidden: Sequence[int]
     out: int
     out_gain: float
+    activation: str = "relu"
 
     @nn.compact
     def __call__(self, x: jax.Array) -> jax.Array:
+        act = _ACTIVATIONS[self.activation]
         for width in self.hidden:
             x = nn.Dense(width, kernel_init=orthogonal(np.sqrt(2.0)),
                          bias_init=nn.initializers.zeros)(x)
-            x = nn.relu(x)
+            x = act(x)
         return nn.Dense(self.out, kernel_init=orthogonal(self.out_gain),
                         bias_init=nn.initializers.zeros)(x)
 
@@ -89,10 +96,17 @@ class Networks(NamedTuple):
     value: Callable
 
 
-def make_networks(obs_size: int, action_size: int, hidden: Sequence[int] = (64, 64)) -> Networks:
-    """Policy-mean and value MLPs for the given sizes (Table 3.1)."""
-    mean_net = MLP(tuple(hidden), action_size, 0.01)
-    value_net = MLP(tuple(hidden), 1, 1.0)
+def make_networks(obs_size: int, action_size: int, hidden: Sequence[int] = (64, 64), activation: str = "relu",
+                  mean_output: str = "linear") -> Networks:
+    """Policy-mean and value MLPs for the given sizes (Table 3.1); activation "relu" or "tanh",
+    mean_output "linear" or "tanh"."""
+    if activation not in _ACTIVATIONS:
+        raise ValueError(f"activation={activation!r}; valid choices: {', '.join(_ACTIVATIONS)}")
+    if mean_output not in ("linear", "tanh"):
+        raise ValueError(f"mean_output={mean_output!r}; valid choices: linear, tanh")
+    mean_net = MLP(tuple(hidden), action_size, 0.01, activation)
+    value_net = MLP(tuple(hidden), 1, 1.0, activation)
+    squash = jnp.tanh if mean_output == "tanh" else (lambda x: x)
 
     def init(key: jax.Array) -> tuple[PolicyParams, dict]:
         k_pi, k_v = jax.random.split(key)
@@ -102,7 +116,7 @@ def make_networks(obs_size: int, action_size: int, hidden: Sequence[int] = (64, 
         return policy, value_net.init(k_v, dummy)
 
     def policy(params: PolicyParams, obs: jax.Array) -> tuple[jax.Array, jax.Array]:
-        return mean_net.apply(params.mean, obs), params.log_std
+        return squash(mean_net.apply(params.mean, obs)), params.log_std
 
     def value(params: dict, obs: jax.Array) -> jax.Array:
         return value_net.apply(params, obs)[..., 0]

@@ -54,8 +54,8 @@ def init_collector(env, key: jax.Array, num_envs: int) -> Collector:
                      ep_return=jnp.zeros((num_envs,), jnp.float32))
 
 
-def _normalize(obs_rms: norm.RunningMeanStd, obs: jax.Array, enabled: bool) -> jax.Array:
-    return norm.rms_normalize(obs_rms, obs) if enabled else obs
+def _normalize(obs_rms: norm.RunningMeanStd, obs: jax.Array, enabled: bool, clip: float) -> jax.Array:
+    return norm.rms_normalize(obs_rms, obs, clip) if enabled else obs
 
 
 def env_action(action: jax.Array, clip_actions: bool) -> jax.Array:
@@ -66,11 +66,12 @@ def env_action(action: jax.Array, clip_actions: bool) -> jax.Array:
 def collect(env, nets: Networks, policy: PolicyParams, collector: Collector, key: jax.Array,
             gamma: jax.Array, length: int, normalize_obs: bool = True,
             scale_reward: bool = True, clip_actions: bool = True,
-            zero: jax.Array | None = None) -> tuple[Collector, Transition]:
+            zero: jax.Array | None = None, obs_clip: float = 10.0) -> tuple[Collector, Transition]:
     """Run `length` steps of the N environments under `policy`; returns Transition [length, N].
 
     clip_actions: the env gets clip(a, -1, 1) (StaticConfig.action_bounds "clip"), else the raw
     sample ("simulator": the simulator clamps the controls, the control cost sees the raw action).
+    obs_clip: the bound of normalised observations (StaticConfig.obs_clip: 10, or 5 with data="ppo1").
     zero: `device_loops.runtime_zero(...)`; each step's Transition then passes through
     `device_loops.opaque` before the scan stacks it (same values; the loop can stay on the GPU).
     """
@@ -79,7 +80,7 @@ def collect(env, nets: Networks, policy: PolicyParams, collector: Collector, key
 
     def step(c: Collector, k: jax.Array) -> tuple[Collector, Transition]:
         obs_rms = norm.rms_update(c.obs_rms, c.env.obs) if normalize_obs else c.obs_rms
-        obs = _normalize(obs_rms, c.env.obs, normalize_obs)
+        obs = _normalize(obs_rms, c.env.obs, normalize_obs, obs_clip)
         mean, log_std = nets.policy(policy, obs)
         action = gaussian_sample(k, mean, log_std)
         env_state, res = env_step(c.env, env_action(action, clip_actions))
@@ -92,7 +93,7 @@ def collect(env, nets: Networks, policy: PolicyParams, collector: Collector, key
         tr = Transition(obs=obs, action=action, log_prob=gaussian_log_prob(mean, log_std, action),
                         reward=res.reward, scaled_reward=scaled, terminated=res.terminated,
                         truncated=res.truncated,
-                        next_obs=_normalize(obs_rms, res.final_obs, normalize_obs),
+                        next_obs=_normalize(obs_rms, res.final_obs, normalize_obs, obs_clip),
                         episode_return=jnp.where(done, ep_return, 0.0), episode_done=done)
         new = Collector(env=env_state, obs_rms=obs_rms, reward_scaler=scaler,
                         ep_return=jnp.where(done, 0.0, ep_return))

@@ -11,8 +11,8 @@ and returns pure functions of traced `Hyperparams` and keys, so
 Running in chunks (`run` twice with n and m iterations) gives exactly the state and metrics of one
 run of n + m iterations: every key lives in the state. Metrics are a dict of float32 arrays
 [num_iterations] (SPEC section 9): env_steps, episode_return (mean raw return of the episodes that
-finished in the iteration, NaN when none did), episodes, entropy, kl (mean KL(new||old) on the batch
-after the update), entropy_change, nan (1 once any non-finite value appeared; from then on the run keeps its last finite
+finished in the iteration, NaN when none did), episodes, entropy, kl and kl_old_new (mean
+KL(new||old) and KL(old||new) on the batch after the update), entropy_change, nan (1 once any non-finite value appeared; from then on the run keeps its last finite
 parameters, `_freeze_if_diverged`), plus the algorithm's
 own (loss terms, MMPO's active-ramp shares, f-PPO's divergence estimate, TRPO's step statistics).
 """
@@ -97,7 +97,7 @@ def make_trainer(static: StaticConfig, env=None, algorithm: base.Algorithm | Non
     """Pure init/run functions for one run of `static` (vmap them over seeds and Hyperparams)."""
     validate_static(static)
     env = env if env is not None else envs.for_static(static)
-    nets = make_networks(env.observation_size, env.action_size, static.hidden)
+    nets = make_networks(env.observation_size, env.action_size, static.hidden, static.activation, static.mean_output)
     algorithm = algorithm if algorithm is not None else get_algorithm(static, nets)
     n_iter = static.num_iterations
 
@@ -111,8 +111,8 @@ def make_trainer(static: StaticConfig, env=None, algorithm: base.Algorithm | Non
         """The first half of an iteration: T steps with pi_old, GAE -> (collector, traj, Batch [T])."""
         zero = device_loops.runtime_zero(state.iteration)
         collector, traj = rollout.collect(env, nets, state.algo.policy, state.collector, key, hp.gamma,
-                                          static.rollout_length, static.normalize_obs, static.scale_reward,
-                                          static.clip_actions, zero)
+                                          static.rollout_length, static.normalize_obs, static.reward_scaling,
+                                          static.clip_actions, zero, static.obs_clip)
         return collector, traj, make_batch(nets, state.algo, traj, hp, zero)
 
     def iteration(state: TrainState, hp: Hyperparams) -> tuple[TrainState, dict]:
@@ -123,6 +123,7 @@ def make_trainer(static: StaticConfig, env=None, algorithm: base.Algorithm | Non
 
         mean_new, log_std_new = nets.policy(algo.policy, batch.obs)
         kl = jnp.mean(divergences.gaussian_kl(mean_new, log_std_new, batch.mean_old, batch.log_std_old))
+        kl_old_new = jnp.mean(divergences.gaussian_kl(batch.mean_old, batch.log_std_old, mean_new, log_std_new))
         entropy = divergences.gaussian_entropy(log_std_new)
         finite = base.tree_all_finite((algo.policy, algo.value)) & jnp.isfinite(kl)
         nan = state.nan | ~finite
@@ -130,6 +131,7 @@ def make_trainer(static: StaticConfig, env=None, algorithm: base.Algorithm | Non
         ep_return, episodes = _episode_stats(traj)
         metrics = {"env_steps": (state.iteration + 1).astype(jnp.float32) * static.steps_per_iter,
                    "episode_return": ep_return, "episodes": episodes, "entropy": entropy, "kl": kl,
+                   "kl_old_new": kl_old_new,
                    "entropy_change": entropy - divergences.gaussian_entropy(batch.log_std_old),
                    "nan": nan.astype(jnp.float32), **info}
         metrics = device_loops.opaque(device_loops.runtime_zero(state.iteration),

@@ -72,6 +72,33 @@ def normalize_advantages(adv: jax.Array) -> jax.Array:
     return (adv - adv.mean()) / (adv.std() + 1e-8)
 
 
+def lr_multiplier(progress: jax.Array, decay: jax.Array) -> jax.Array:
+    """The learning-rate schedule's factor 1 - decay * progress (progress in [0, 1]: the fraction of
+    training done before this iteration). decay 0: constant; decay 1: linear from 1 at the start to 0
+    at the end of training, as OpenAI baselines ppo1's `schedule='linear'` (its `cur_lrmult`)."""
+    return 1.0 - decay * progress
+
+
+def scheduled(hp, progress: jax.Array):
+    """`hp` with `lr` and `lr_value` multiplied by `lr_multiplier(progress, hp.lr_decay)`."""
+    m = lr_multiplier(progress, hp.lr_decay)
+    return hp.replace(lr=hp.lr * m, lr_value=hp.lr_value * m)
+
+
+def prepare_advantages(batch: Batch, static) -> Batch:
+    """The batch's advantages normalised once over the whole batch where `static.batch_advantage_norm`
+    (data="ppo1"); otherwise unchanged (`minibatch_advantages` then normalises each minibatch)."""
+    if static.batch_advantage_norm:
+        return batch._replace(advantage=normalize_advantages(batch.advantage))
+    return batch
+
+
+def minibatch_advantages(adv: jax.Array, static) -> jax.Array:
+    """A minibatch's advantages [K] as the loss uses them: normalised per minibatch (VecNormalize-style
+    data handling) or already normalised per batch by `prepare_advantages` (ppo1)."""
+    return adv if static.batch_advantage_norm else normalize_advantages(adv)
+
+
 def minibatch_epochs(body: Callable, carry: Any, data: Any, minibatch_size: int, epochs: int,
                      key: jax.Array, unroll: int = 1, zero: jax.Array | None = None) -> tuple[Any, Any]:
     """Scan `body(carry, minibatch) -> (carry, info)` over `epochs` shuffled passes of K-sized minibatches.
@@ -111,11 +138,14 @@ def batch_epochs(body: Callable, carry: Any, batch: Batch, static, key: jax.Arra
 
 def minibatch_update(minibatch: Callable, static) -> Callable:
     """update(state, batch, hp, key, progress) applying `minibatch(state, mb: Batch, hp) -> (state, info)`
-    over `static.epochs` shuffled passes of `static.minibatch_size`; info averaged over all minibatches."""
+    over `static.epochs` shuffled passes of `static.minibatch_size`; info averaged over all minibatches.
+    `minibatch` gets `scheduled(hp, progress)` (the learning rates of this iteration) and the batch after
+    `prepare_advantages`."""
 
     def update(state: AlgoState, batch: Batch, hp, key: jax.Array, progress: jax.Array):
-        state, info = batch_epochs(lambda s, mb: minibatch(s, mb, hp), state, batch, static, key,
-                                   device_loops.runtime_zero(progress))
+        hp_t = scheduled(hp, progress)
+        state, info = batch_epochs(lambda s, mb: minibatch(s, mb, hp_t), state, prepare_advantages(batch, static),
+                                   static, key, device_loops.runtime_zero(progress))
         return state, jax.tree.map(jnp.mean, info)
 
     return update

@@ -2,8 +2,9 @@
 
 Per minibatch: theta <- Adam ascending mean[r_t A_t] - beta_f * mean[d_t], with
 d_t = f_{1-alpha}(r_t) = r_t f_alpha(1/r_t) the per-sample estimate of D_alpha(pi_old || pi_theta)
-over a_t ~ pi_old; phi <- Adam descending the value loss (Eq. 4.6). Advantages are normalised per
-minibatch. alpha and beta_f are traced: one compile serves the seven alphas of Fig. 4.2.
+over a_t ~ pi_old; phi <- Adam descending the value loss (Eq. 4.6). Both Adams use lr (lr_value) times
+the schedule's factor 1 - lr_decay * progress (`base.scheduled`). Advantages are normalised per
+minibatch (per batch with `data="ppo1"`). alpha and beta_f are traced: one compile serves the seven alphas of Fig. 4.2.
 """
 
 from __future__ import annotations
@@ -33,7 +34,7 @@ def make(static, nets: Networks) -> base.Algorithm:
                               extra=())
 
     def minibatch(state: base.AlgoState, mb: base.Batch, hp) -> tuple[base.AlgoState, dict]:
-        adv = base.normalize_advantages(mb.advantage)
+        adv = base.minibatch_advantages(mb.advantage, static)
 
         def neg_objective(p):
             mean, log_std = nets.policy(p, mb.obs)

@@ -1,14 +1,15 @@
 """MMPO and MMPO+Ent (Chapter 3, Algorithm 1; SPEC section 3).
 
-Per minibatch, in Algorithm 1's order, each with its own Adam (lr = hparams.lr, value: lr_value):
+Per minibatch, in Algorithm 1's order, each with its own Adam (lr = hparams.lr, value: lr_value, both
+times the schedule's factor 1 - lr_decay * progress, `base.scheduled`):
   1. theta <- Adam_J ascending J = mean[r_t A_t]                                    (Eq. 3.6)
-  2. theta <- Adam_KL descending L_KL = max(mean[KL(pi_theta || pi_old)] - eps, 0)   (Eq. 3.7),
-     at the theta after step 1 (`mmpo_update="sequential"`, default) or at the same theta as step 1
-     (`"simultaneous"`).
+  2. theta <- Adam_KL descending L_KL = max(mean[KL(pi_theta || pi_old)] - eps, 0)   (Eq. 3.7;
+     `kl_direction=1` bounds KL(pi_old || pi_theta) instead), at the theta after step 1
+     (`mmpo_update="sequential"`, default) or at the same theta as step 1 (`"simultaneous"`).
   3. log_std <- Adam_Ent descending L_Ent = max(mean[H(pi_theta) - H(pi_old)] - beta, 0)
      (Sec. 3.2.2; beta = +inf switches it off: zero gradient, so Adam_Ent never moves).
   4. phi <- Adam_V descending mean[(V_phi(s_t) - R_t)^2]                            (Eq. 3.8)
-Advantages are normalised per minibatch. A ramp's gradient is exactly 0 while its constraint holds;
+Advantages are normalised per minibatch (per batch with `data="ppo1"`). A ramp's gradient is exactly 0 while its constraint holds;
 note that Adam_KL / Adam_Ent still apply their decaying first moment after an active step, as any
 Adam does on a zero gradient — this is the thesis' design of separate optimizers.
 """
@@ -46,7 +47,7 @@ def make(static, nets: Networks) -> base.Algorithm:
                               extra=())
 
     def minibatch(state: base.AlgoState, mb: base.Batch, hp) -> tuple[base.AlgoState, dict]:
-        adv = base.normalize_advantages(mb.advantage)
+        adv = base.minibatch_advantages(mb.advantage, static)
 
         def neg_surrogate(p):
             mean, log_std = nets.policy(p, mb.obs)
@@ -55,7 +56,7 @@ def make(static, nets: Networks) -> base.Algorithm:
 
         def kl_loss(p):
             mean, log_std = nets.policy(p, mb.obs)
-            return losses.mmpo_kl_loss(mean, log_std, mb.mean_old, mb.log_std_old, hp.eps)
+            return losses.mmpo_kl_loss(mean, log_std, mb.mean_old, mb.log_std_old, hp.eps, hp.kl_direction)
 
         (neg_j, _), g_j = jax.value_and_grad(neg_surrogate, has_aux=True)(state.policy)
         p1, opt_j = base.adam_step(state.policy, g_j, state.opt.j, hp.lr)

@@ -2,7 +2,8 @@
 
 Both follow OpenAI baselines' ppo2 (mujoco defaults), whose code the thesis ran: one Adam (eps 1e-5)
 over the policy and a separate value network ("copy"), loss = -objective + value_coef * value loss,
-global gradient-norm clip `max_grad_norm`, advantages normalised per minibatch.
+global gradient-norm clip `max_grad_norm`, advantages normalised per minibatch (per batch with
+`data="ppo1"`).
 - `ppo` (clip): objective min(r A, clip(r, 1-c, 1+c) A); baselines' clipped value loss
   0.5 * max((V-R)^2, (V_old + clip(V-V_old, -c, c) - R)^2); with `static.anneal` the learning rate
   and the clip range fall linearly to 0 over training (thesis Sec. 3.4.3: clip = 0.2 m).
@@ -55,7 +56,7 @@ def make(static, nets: Networks, adaptive_kl: bool = False) -> base.Algorithm:
 
     def loss_fn(params, mb: base.Batch, hp, clip, beta_kl):
         policy, value = params
-        adv = base.normalize_advantages(mb.advantage)
+        adv = base.minibatch_advantages(mb.advantage, static)
         mean, log_std = nets.policy(policy, mb.obs)
         log_ratio = gaussian_log_prob(mean, log_std, mb.action) - mb.log_prob_old
         v = nets.value(value, mb.obs)
@@ -81,7 +82,8 @@ def make(static, nets: Networks, adaptive_kl: bool = False) -> base.Algorithm:
     def update(state: base.AlgoState, batch: base.Batch, hp, key, progress):
         frac = 1.0 - progress if static.anneal else 1.0
         lr, clip = hp.lr * frac, hp.clip * frac
-        state, info = base.batch_epochs(lambda s, mb: minibatch(s, mb, hp, lr, clip), state, batch, static, key,
+        state, info = base.batch_epochs(lambda s, mb: minibatch(s, mb, hp, lr, clip), state,
+                                        base.prepare_advantages(batch, static), static, key,
                                         device_loops.runtime_zero(progress))
         info = jax.tree.map(jnp.mean, info)
         if adaptive_kl:
