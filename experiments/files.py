@@ -18,12 +18,29 @@ def card_slug(device_kind: str) -> str:
     return re.sub(r"[^A-Za-z0-9]+", "-", device_kind).strip("-").lower()
 
 
+def umask() -> int:
+    """The process' file mode creation mask (read from /proc where it can be, so no other thread
+    ever sees a changed mask; else set and restored)."""
+    try:
+        with open("/proc/self/status") as f:
+            for line in f:
+                if line.startswith("Umask:"):
+                    return int(line.split()[1], 8)
+    except (OSError, ValueError):
+        pass
+    mask = os.umask(0o022)
+    os.umask(mask)
+    return mask
+
+
 def atomic_write_bytes(path: str, data: bytes) -> None:
-    """Write `data` to `path` so that readers see the old file or the whole new one, never a part."""
+    """Write `data` to `path` so that readers see the old file or the whole new one, never a part.
+    The file gets the mode a plain open() would give it (0o666 less the umask), not mkstemp's 0o600."""
     d = os.path.dirname(os.path.abspath(path))
     os.makedirs(d, exist_ok=True)
     fd, tmp = tempfile.mkstemp(dir=d, prefix="." + os.path.basename(path) + ".", suffix=".tmp")
     try:
+        os.fchmod(fd, 0o666 & ~umask())
         with os.fdopen(fd, "wb") as f:
             f.write(data)
             f.flush()

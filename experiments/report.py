@@ -434,16 +434,30 @@ def _csv(rows: list[list[Any]]) -> str:
     return "\n".join(",".join(cell(x) for x in r) for r in rows) + "\n"
 
 
+def _own_hparams(algo: str, point: dict[str, Any]) -> list[str]:
+    """The hyperparameters `algo` reads (config.ALGO_HPARAMS), those the point records; all the
+    point's keys for an algorithm this version does not know."""
+    own = config.ALGO_HPARAMS.get(algo)
+    return [k for k in own if k in point] if own is not None else list(point)
+
+
+def _hp_cell(point: dict[str, Any], k: str) -> Any:
+    v = point.get(k)
+    return "none" if k == "beta" and v is None else files.jsonable_back(v)
+
+
 def summary_csv(data, rows=None) -> str:
+    """summary.csv: one row per task x configuration, then a column per hyperparameter of the
+    algorithms present; a row fills only its own algorithm's (another's are left empty)."""
     rows = rows if rows is not None else final_rows(data)
     cols = ["task", "thesis_id", "group", "algo", "label", "seeds", "valid_seeds", "sampled_mean", "sampled_std",
             "mean_action_mean", "mean_action_std", "random", "normalized_sampled", "normalized_mean_action",
             "nan_seeds", "thesis_mean", "thesis_std"]
-    hp_keys = list(dict.fromkeys(k for r in rows for k in r["hparams"]))
+    own = [_own_hparams(r["algo"], r["hparams"]) for r in rows]
+    hp_keys = list(dict.fromkeys(k for keys in own for k in keys))
     out = [cols + hp_keys]
-    for r in rows:
-        out.append([r[c] for c in cols] + [files.jsonable_back(r["hparams"].get(k)) if k != "beta" or r["hparams"].get(k) is not None
-                                           else "none" for k in hp_keys])
+    for r, keys in zip(rows, own):
+        out.append([r[c] for c in cols] + [_hp_cell(r["hparams"], k) if k in keys else "" for k in hp_keys])
     return _csv(out)
 
 
@@ -501,6 +515,22 @@ def _log_kl_axis(ax, floor: float = 1e-4) -> None:
         ax.set_ylim(bottom=max(min(ys) / 2, floor))
 
 
+def fmt_steps(x: float, pos: Any = None) -> str:
+    """An environment-step count as a tick label: 0, 512, 20k, 200k, 1M, 1.5M, 2.5G."""
+    for div, unit in ((1e9, "G"), (1e6, "M"), (1e3, "k")):
+        if abs(x) >= div:
+            return f"{x / div:.3g}{unit}"
+    return f"{x:.0f}"
+
+
+def _steps_axis(ax) -> None:
+    """Readable step counts on the x axis (200k, 1M), no offset or 1e6 multiplier."""
+    from matplotlib.ticker import FuncFormatter, MaxNLocator
+
+    ax.xaxis.set_major_locator(MaxNLocator(nbins=5, steps=[1, 2, 2.5, 5, 10]))
+    ax.xaxis.set_major_formatter(FuncFormatter(fmt_steps))
+
+
 def _save_figure(fig, path: str, dpi: int) -> str:
     """Write `fig` as PNG atomically (tmp file + rename), close it, return `path`."""
     import matplotlib.pyplot as plt
@@ -554,7 +584,7 @@ def plot_alpha_pairs(data, metric: str, path: str, ylabel: str, title: str) -> s
                     ax.plot(x, m, color=colors[a], lw=1.3, label=f"alpha={a:g}")
                     ax.fill_between(x, m - sd, m + sd, color=colors[a], alpha=0.18, lw=0)
             ax.set_xlim(left=0)
-            ax.ticklabel_format(axis="x", style="sci", scilimits=(0, 0))
+            _steps_axis(ax)
             ax.grid(alpha=0.3)
             ax.legend(fontsize=8, loc="best", frameon=False)
             if r == 0:
@@ -610,7 +640,7 @@ def plot_metric(data, metric: str, path: str, ylabel: str, title: str) -> str | 
         ax.set_xlabel("environment steps")
         if i % ncols == 0:  # same quantity in every panel: label the first column only
             ax.set_ylabel(ylabel)
-        ax.ticklabel_format(axis="x", style="sci", scilimits=(0, 0))
+        _steps_axis(ax)
         ax.grid(alpha=0.3)
     for ax in list(axes.flat)[len(tasks):]:
         ax.set_visible(False)

@@ -19,21 +19,20 @@ import math
 import os
 import signal
 import sys
+import tempfile
 import threading
 import time
 import warnings
 from typing import Any
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 
+from mmpo_jax import api, config, sharding
 from mmpo_jax.checkpoint import CheckpointError, Checkpointer
-from mmpo_jax import sharding
-from mmpo_jax.config import Hyperparams
 
-from experiments import files
-from experiments.sweep import NON_IDENTITY, SweepSpec, UsageError
+from experiments import files, tensorboard
+from experiments.spec import NON_IDENTITY, SweepSpec, UsageError, differences
 
 STOP_ENV = "MMPO_SWEEP_STOP_AFTER_CHUNKS"
 PROCESS_ENV = "MMPO_SWEEP_PROCESS"
@@ -42,26 +41,37 @@ MERGE_TIMEOUT_ENV = "MMPO_SWEEP_MERGE_TIMEOUT"
 
 # --------------------------------------------------------------------------------- run directory
 
-def _diff_json(a: Any, b: Any, path: str = "") -> list[str]:
-    if isinstance(a, dict) and isinstance(b, dict):
-        out = []
-        for k in sorted(set(a) | set(b)):
-            if k not in a or k not in b:
-                out.append(f"{path}{k}: {'absent' if k not in a else json.dumps(a[k])[:80]} (run dir) vs "
-                           f"{'absent' if k not in b else json.dumps(b[k])[:80]} (command)")
-            else:
-                out += _diff_json(a[k], b[k], f"{path}{k}.")
-        return out
-    if a != b:
-        return [f"{path.rstrip('.')}: {json.dumps(a)[:120]} (run dir) vs {json.dumps(b)[:120]} (command)"]
-    return []
+def _creatable(out: str) -> str | None:
+    """None when directory `out` exists or can be made, else why not. Probes by creating (and at
+    once removing) a temporary directory in `out` or its nearest existing ancestor: nothing stays."""
+    probe_in = os.path.abspath(out)
+    while not os.path.isdir(probe_in):
+        if os.path.exists(probe_in):
+            return f"{probe_in} is not a directory"
+        probe_in = os.path.dirname(probe_in)
+    try:
+        os.rmdir(tempfile.mkdtemp(dir=probe_in, prefix=".probe-"))
+    except OSError as e:
+        return f"cannot create a directory in {probe_in} ({e.strerror or e})"
+    return None
+
+
+def check_outputs(spec: SweepSpec) -> None:
+    """Everything the sweep will write can be written (`check_run_dir`, TensorBoard); else UsageError."""
+    check_run_dir(spec)
+    if spec.tensorboard and tensorboard.missing():
+        raise UsageError(tensorboard.missing())
 
 
 def check_run_dir(spec: SweepSpec) -> None:
-    """An existing `out` must be a run directory of the same sweep (else UsageError, nothing written)."""
+    """`out` must be creatable, and an existing `out` a run directory of the same sweep (else
+    UsageError naming what is wrong or differs; nothing written)."""
     out = spec.out
     if os.path.exists(out) and not os.path.isdir(out):
         raise UsageError(f"out={out} exists and is not a directory")
+    why = _creatable(out)
+    if why:
+        raise UsageError(f"out={out} cannot be used: {why}; choose another out=")
     if not os.path.isdir(out) or not os.listdir(out):
         return
     path = os.path.join(out, "config.json")
@@ -75,43 +85,16 @@ def check_run_dir(spec: SweepSpec) -> None:
         raise UsageError(f"{path} is unreadable ({e}); move the directory away or choose another out=") from None
     new = json.loads(json.dumps(files.jsonable(spec.to_json())))
     keys = [k for k in new if k not in NON_IDENTITY and k not in ("command", "version", "reference")]
-    diffs = _diff_json({k: old.get(k) for k in keys}, {k: new[k] for k in keys})
+    diffs = differences({k: old.get(k) for k in keys}, {k: new[k] for k in keys})
     if diffs:
-        raise UsageError(f"out={out} holds a different sweep than this command (to resume, rerun its "
-                         f"command: {old.get('command')}); differences:\n  " + "\n  ".join(diffs[:10]))
+        raise UsageError(f"out={out} holds a different sweep than this command; to resume it, rerun its "
+                         f"command: {old.get('command')}\ndifferences:\n  " + "\n  ".join(diffs[:20])
+                         + (f"\n  ... and {len(diffs) - 20} more" if len(diffs) > 20 else ""))
 
 
 # --------------------------------------------------------------------------------------- helpers
 
-def _stack_hparams(points: list[dict[str, float]]) -> Hyperparams:
-    hps = [Hyperparams(**p).as_arrays() for p in points]
-    return jax.tree.map(lambda *x: jnp.stack(x), *hps)
-
-
-def _seed_keys(seeds: list[int], stream: int) -> jax.Array:
-    return jnp.stack([jax.random.fold_in(jax.random.PRNGKey(s), stream) if stream else jax.random.PRNGKey(s)
-                      for s in seeds])
-
-
-def _host_rows(x: Any, r: int) -> Any:
-    """The first r rows of a (possibly sharded) array, copied to the host shard by shard.
-
-    Slicing a sharded array on the device would run an all-gather across the devices; on CPU the
-    simulated devices are threads of one pool, and that collective could wait forever for a thread
-    (a deadlock seen under load in tests/test_sharding.py). Typed PRNG keys go through their key data
-    and come back as typed keys on the host's default device."""
-    if hasattr(x, "dtype") and jnp.issubdtype(x.dtype, jax.dtypes.prng_key):
-        data = np.asarray(jax.device_get(jax.random.key_data(x)))[:r]
-        return jax.random.wrap_key_data(data, impl=jax.random.key_impl(x))
-    return np.asarray(jax.device_get(x))[:r]
-
-
-def _auto_chunk(n: int) -> int:
-    """Iterations per chunk: a divisor of n giving 8..50 chunks, closest to 20 (one compile), else ceil(n/20)."""
-    cands = [d for d in range(1, n + 1) if n % d == 0 and 8 <= n // d <= 50]
-    if cands:
-        return min(cands, key=lambda d: abs(n // d - 20))
-    return max(1, math.ceil(n / 20))
+_stack_hparams, _seed_keys = api.stack_hparams, api.seed_keys  # the names tests use
 
 
 def _fmt_time(s: float) -> str:
@@ -244,117 +227,105 @@ def run_job(spec: SweepSpec, task: str, group, runs: range, ck_dir: str, progres
             devices: list) -> dict:
     """Train runs `runs` (flat indices into configs x seeds) of one group on one task, evaluate them.
 
-    The runs form one vmapped program whose runs axis is sharded over `devices` (padded to a multiple
-    of their count by repeating runs; see mmpo_jax.sharding). Checkpoints hold only the real runs,
+    The runs form one vmapped program whose runs axis is sharded over `devices` (`mmpo_jax.api.plan`;
+    padded to a multiple of their count by repeating runs). After each chunk: a checkpoint, the
+    TensorBoard events (spec.tensorboard) and a progress line. Checkpoints hold only the real runs,
     as [configs, seeds, ...] when `runs` is the whole group, else as [len(runs), ...].
     Returns the flat results: m/<metric> [r, iterations], eval/<k> [r], timing, devices.
     """
-    from mmpo_jax.evaluate import make_evaluate
-    from mmpo_jax.train import make_trainer
-
     static = spec.static_config(group, task)
-    trainer = make_trainer(static)
+    program = api.plan(static, group.points, spec.seeds, runs, devices)
     C, S, r = len(group.points), len(spec.seeds), len(runs)
-    cfg_of, seed_of = np.array([i // S for i in runs]), np.array([i % S for i in runs])
-    seeds = [spec.seeds[s] for s in seed_of]
     lead = (C, S) if r == C * S else (r,)
     tag = f"{task}/{group.name}"
-
-    devs = devices[:min(len(devices), r)]  # fewer runs than devices: one run per device, no padding
-    D = len(devs)
-    sh = sharding.runs_sharding(sharding.runs_mesh(devs))
-    padded = sharding.padded_size(r, D)
-    hps = jax.device_put(sharding.pad(jax.tree.map(lambda x: x[cfg_of], _stack_hparams(group.points)), D), sh)
-    keys = jax.device_put(sharding.pad(_seed_keys(seeds, 0), D), sh)
+    D = program.num_devices
 
     def to_disk(tree):  # padded, sharded -> the real runs on the host, laid out as in the checkpoint
-        return jax.tree.map(lambda x: _host_rows(x, r).reshape(lead + x.shape[1:]), tree)
-
-    def from_disk(tree):
-        flat = jax.tree.map(lambda x: x.reshape((r,) + x.shape[len(lead):]), tree)
-        return jax.device_put(sharding.pad(flat, D), sh)
-
-    vrun = lambda n: jax.vmap(lambda s, h: trainer.run(s, h, n))  # noqa: E731
-    # init runs on one device, then is spread. (A sharded CPU init used to deadlock: LAPACK's QR in
-    # flax's orthogonal initialiser waited for a thread pool the per-device executions filled; the
-    # networks now use networks.orthogonal, which has no LAPACK call. One-device init is kept: cheap.)
-    states = jax.device_put(jax.jit(jax.vmap(trainer.init))(*jax.device_get((hps, keys))), sh)
-    names = sorted(jax.eval_shape(lambda s, h: vrun(1)(s, h)[1], states, hps))
+        return jax.tree.map(lambda x: x.reshape(lead + x.shape[1:]), api.to_host(program, tree))
 
     meta = {"task": task, "group": group.name, "algo": group.algo, "static": static.identity(),
-            "points": files.jsonable(group.points), "seeds": spec.seeds, **env_identity(trainer.env)}
+            "points": files.jsonable(group.points), "seeds": spec.seeds, **env_identity(program.trainer.env)}
     if r != C * S:
         meta["runs"] = [runs.start, runs.stop]
     ck = Checkpointer(ck_dir, metadata=meta)
-    try:
-        n_total = static.num_iterations
-        done, chunks = 0, {k: [] for k in names}
-        last = ck.latest_step()
-        if last is not None:
-            target = {"state": to_disk(states), "metrics": {k: np.zeros(lead + (last,), np.float32) for k in names}}
-            done, restored = ck.restore(target, last)
-            states = from_disk(restored["state"])
-            for k in names:
-                chunks[k].append(restored["metrics"][k].reshape(r, -1))
-            progress.say(f"[{tag}] resumed from checkpoint at iteration {done}/{n_total}")
+    tb = None
+    seen = {"nan": np.zeros(r, bool), "so_far": {}}
 
-        chunk = spec.checkpoint_every or _auto_chunk(n_total)
-        compiled: dict[int, Any] = {}
-        # timing accumulates over the calls a run takes (a resumed run reports the whole run's)
-        before = ck.restored_info.get("timing", {}) if done else {}
-        compile_s, run_s = float(before.get("compile_s", 0.0)), float(before.get("run_s", 0.0))
-        run_iters = int(before.get("run_iters", 0))
-        nan_seen = (chunks["nan"][0][:, -1] > 0) if done else np.zeros(r, bool)
-        where = _placement_words(runs, C * S, D, padded)
-        while done < n_total:
-            n = min(chunk, n_total - done)
-            if n not in compiled:
-                t0 = time.perf_counter()
-                fn = jax.jit(vrun(n), in_shardings=(sh, sh), out_shardings=sh)
-                compiled[n] = fn.lower(states, hps).compile()
-                dt = time.perf_counter() - t0
-                compile_s += dt
-                progress.say(f"[{tag}] compiled a chunk of {n} iterations for {C} config(s) x {S} seed(s) "
-                             f"in {dt:.1f} s{where}")
-                split = sharding.check_split(compiled[n], sh)
-                if D > 1 and (not split["outputs_split"] or split["collectives"]):
-                    progress.say(f"[{tag}] warning: the runs axis is not cleanly split over {D} devices "
-                                 f"(outputs split: {split['outputs_split']}, collectives: {split['collectives']})")
-            t0 = time.perf_counter()
-            states, m = compiled[n](states, hps)
-            m = {k: np.asarray(v, np.float32)[:r] for k, v in jax.device_get(m).items()}
-            dt = time.perf_counter() - t0
-            run_s, run_iters = run_s + dt, run_iters + n
-            for k in names:
-                chunks[k].append(m[k])
-            done += n
-            ck.save(done, {"state": to_disk(states),
-                           "metrics": {k: np.concatenate(chunks[k], axis=1).reshape(lead + (done,)) for k in names}},
-                    info={"timing": {"compile_s": compile_s, "run_s": run_s, "run_iters": run_iters}})
-            _report_chunk(progress, tag, static, group, seeds, cfg_of, m, done, n_total, run_s, run_iters, nan_seen)
-            stop["chunks"] += 1
-            if stop["limit"] is not None and stop["chunks"] >= stop["limit"]:
-                raise KeyboardInterrupt(f"{STOP_ENV}={stop['limit']}")
+    def restore(prog, fresh):  # the latest checkpoint, if any; then the TensorBoard files from there
+        nonlocal tb
+        resumed = _restore(ck, prog, fresh, to_disk, lead, r)
+        if resumed is not None:
+            seen["nan"], seen["so_far"] = resumed.metrics["nan"][:, -1] > 0, dict(resumed.metrics)
+            progress.say(f"[{tag}] resumed from checkpoint at iteration {resumed.done}/{static.num_iterations}")
+        if spec.tensorboard:
+            tb = tensorboard.job_writer(spec.out, task, group, program.config_of, program.seeds,
+                                        config.ALGO_HPARAMS[group.algo])
+            if resumed is not None:
+                tb.write(resumed.metrics)
+        return resumed
+
+    where = _placement_words(runs, C * S, D, program.padded)
+
+    def on_compile(n, compiled, seconds):
+        progress.say(f"[{tag}] compiled a chunk of {n} iterations for {C} config(s) x {S} seed(s) "
+                     f"in {seconds:.1f} s{where}")
+        split = sharding.check_split(compiled, program.sharding)
+        if D > 1 and (not split["outputs_split"] or split["collectives"]):
+            progress.say(f"[{tag}] warning: the runs axis is not cleanly split over {D} devices "
+                         f"(outputs split: {split['outputs_split']}, collectives: {split['collectives']})")
+
+    def on_chunk(c: api.Chunk):
+        so_far = seen["so_far"]
+        for k, v in c.metrics.items():
+            so_far[k] = np.concatenate([so_far[k], v], axis=1) if k in so_far else v
+        t = c.timing
+        ck.save(c.done, {"state": to_disk(c.state),
+                         "metrics": {k: v.reshape(lead + (c.done,)) for k, v in so_far.items()}},
+                info={"timing": {"compile_s": t.compile_s, "run_s": t.run_s, "run_iters": t.run_iters}})
+        if tb is not None:
+            tb.write(c.metrics)
+        _report_chunk(progress, tag, static, group, program.seeds, program.config_of, c.metrics, c.done,
+                      c.total, t.run_s, t.run_iters, seen["nan"])
+        stop["chunks"] += 1
+        if stop["limit"] is not None and stop["chunks"] >= stop["limit"]:
+            raise KeyboardInterrupt(f"{STOP_ENV}={stop['limit']}")
+
+    try:
+        out = api.run(program, spec.checkpoint_every or api.auto_chunk(static.num_iterations),
+                      restore=restore, on_compile=on_compile, on_chunk=on_chunk)
     finally:
         ck.close()
-    metrics = {k: np.concatenate(chunks[k], axis=1) for k in names}
+        if tb is not None:
+            tb.close()
 
-    evaluate = make_evaluate(static, trainer.env)
-    ev = jax.jit(jax.vmap(evaluate), in_shardings=(sh, sh), out_shardings=sh)
-    t0 = time.perf_counter()
-    ev_out = jax.device_get(ev(states, jax.device_put(sharding.pad(_seed_keys(seeds, 1), D), sh)))
-    eval_s = time.perf_counter() - t0
-
-    part = {f"m/{k}": v for k, v in metrics.items()}
-    part.update({f"eval/{k}": np.asarray(v, np.float32)[:r] for k, v in ev_out.items()})
-    part["timing"] = np.array([compile_s, run_s, run_iters * static.steps_per_iter * r, eval_s], np.float64)
+    t = out.timing
+    part = {f"m/{k}": v for k, v in out.metrics.items()}
+    part.update({f"eval/{k}": v for k, v in out.evaluation.items()})
+    part["timing"] = np.array([t.compile_s, t.run_s, t.run_iters * static.steps_per_iter * r, out.eval_s], np.float64)
     part["devices"] = np.array([D, 1], np.int64)
     part["runs"] = np.asarray(runs, np.int64)
-    sps = run_iters * static.steps_per_iter * r / run_s if run_s > 0 else float("nan")
-    progress.say(f"[{tag}] done: {n_total} iterations, compile {compile_s:.1f} s, run {run_s:.1f} s "
+    sps = t.run_iters * static.steps_per_iter * r / t.run_s if t.run_s > 0 else float("nan")
+    progress.say(f"[{tag}] done: {static.num_iterations} iterations, compile {t.compile_s:.1f} s, run {t.run_s:.1f} s "
                  f"({sps:,.0f} env steps/s over {r} runs{f' on {D} devices' if D > 1 else ''}), "
-                 f"evaluation {eval_s:.1f} s")
+                 f"evaluation {out.eval_s:.1f} s")
     return part
+
+
+def _restore(ck: Checkpointer, program, fresh, to_disk, lead: tuple, r: int) -> api.Resume | None:
+    """The latest checkpoint as an `api.Resume` (None when there is none; CheckpointError when it
+    is unreadable or belongs to another run)."""
+    last = ck.latest_step()
+    if last is None:
+        return None
+    names = api.metric_names(program, fresh)
+    target = {"state": to_disk(fresh), "metrics": {k: np.zeros(lead + (last,), np.float32) for k in names}}
+    done, restored = ck.restore(target, last)
+    flat = jax.tree.map(lambda x: x.reshape((r,) + x.shape[len(lead):]), restored["state"])
+    before = ck.restored_info.get("timing", {})
+    timing = api.Timing(float(before.get("compile_s", 0.0)), float(before.get("run_s", 0.0)),
+                        int(before.get("run_iters", 0)))
+    return api.Resume(done, api.to_device(program, flat), {k: restored["metrics"][k].reshape(r, -1) for k in names},
+                      timing)
 
 
 def _placement_words(runs: range, total: int, D: int, padded: int) -> str:
@@ -392,7 +363,7 @@ def random_baseline(spec: SweepSpec, task: str) -> dict:
 
     static = spec.static_config(spec.groups[0], task)
     fn = jax.jit(jax.vmap(make_random_baseline(static)))
-    per_seed = np.asarray(jax.device_get(fn(_seed_keys(spec.seeds, 2))), np.float64)
+    per_seed = np.asarray(jax.device_get(fn(api.seed_keys(spec.seeds, 2))), np.float64)
     return {"mean": float(np.mean(per_seed)), "per_seed": per_seed.tolist(),
             "episodes": static.eval_episodes}
 
@@ -410,11 +381,17 @@ def run_sweep(spec: SweepSpec) -> int:
     except UsageError as e:
         print(f"error: {e}", file=sys.stderr)
         raise SystemExit(2)
-    os.makedirs(spec.out, exist_ok=True)
     t_start = time.perf_counter()
     cfg_path = os.path.join(spec.out, "config.json")
-    if not os.path.exists(cfg_path):
-        files.atomic_write_json(cfg_path, spec.to_json())
+    try:
+        os.makedirs(spec.out, exist_ok=True)
+        if not os.path.exists(cfg_path):
+            files.atomic_write_json(cfg_path, spec.to_json())
+    except OSError as e:
+        print(f"error: out={spec.out} cannot be written ({e.strerror or e}); choose another out=", file=sys.stderr)
+        raise SystemExit(2)
+    if spec.tensorboard:
+        progress.say(f"live curves: tensorboard --logdir {os.path.join(spec.out, tensorboard.SUBDIR)}")
     main_thread = threading.current_thread() is threading.main_thread()
     old_handler = signal.signal(signal.SIGTERM, _raise_interrupt) if main_thread else None  # kill = Ctrl-C
     try:

@@ -15,7 +15,6 @@ Rerunning the same command on an existing run directory resumes from its last ch
 
 from __future__ import annotations
 
-import dataclasses
 import difflib
 import hashlib
 import itertools
@@ -29,6 +28,7 @@ from mmpo_jax import config, xla_flags
 from mmpo_jax.config import ALGO_HPARAMS, ALGOS, HPARAM_NAMES, ConfigError
 
 from experiments import presets as presets_lib
+from experiments.spec import NON_IDENTITY, GroupSpec, SweepSpec, UsageError, hp_from_json, hp_to_json  # noqa: F401
 
 # keys of the sweep itself (not of one run)
 GENERAL_KEYS = {
@@ -42,6 +42,8 @@ GENERAL_KEYS = {
     "progress": "on, off or auto (auto: in-place line on a terminal, one line per chunk otherwise)",
     "devices": "all (default: every local device) or a count: the runs (configs x seeds) are sharded over them; 1 = no sharding",
     "distributed": "auto (default), on or off: jax.distributed over several hosts, each training a block of the runs (docs/MULTI_GPU.md)",
+    "tensorboard": "on (default) or off: TensorBoard event files under <out>/tensorboard/, one run per grid point x seed, "
+                   "written as each chunk finishes (tensorboard --logdir runs/)",
 }
 INT_STATIC = ("num_envs", "steps_per_iter", "epochs", "minibatch_size", "total_steps", "cg_iters", "ls_steps",
               "value_epochs", "value_minibatch", "eval_episodes", "learner_unroll")
@@ -50,65 +52,11 @@ CHOICE_STATIC = {"mmpo_update": ("sequential", "simultaneous"), "divergence": ("
                  "action_bounds": config.ACTION_BOUNDS}
 STATIC_KEYS = INT_STATIC + BOOL_STATIC + tuple(CHOICE_STATIC) + ("hidden", "episode_length", "solver_iterations")
 ALL_KEYS = tuple(GENERAL_KEYS) + STATIC_KEYS + HPARAM_NAMES
-# keys that do not change results: allowed to differ when a run directory is resumed
-NON_IDENTITY = ("out", "name", "checkpoint_every", "progress", "devices", "distributed")
 
 DEFAULT_ALGO = "mmpo"
 DEFAULT_TASKS = ("inverted_pendulum",)
 DEFAULT_SEEDS = 6
 DEFAULT_TOTAL_STEPS = 1_000_000
-
-
-class UsageError(ConfigError):
-    """A command-line word is invalid (exit status 2)."""
-
-
-@dataclasses.dataclass
-class GroupSpec:
-    """One algorithm x one static configuration: its points run as one vmapped program per task."""
-    name: str
-    algo: str
-    static: dict[str, Any]          # StaticConfig fields except algo/task
-    points: list[dict[str, Any]]    # full Hyperparams dict per point (beta may be inf)
-    labels: list[str]
-
-
-@dataclasses.dataclass
-class SweepSpec:
-    preset: str | None
-    tasks: list[str]
-    seeds: list[int]
-    groups: list[GroupSpec]
-    out: str
-    checkpoint_every: int | None
-    progress: str
-    reference: dict[str, Any]
-    argv: list[str]
-    devices: str | int = "all"      # placement only: results do not depend on it
-    distributed: str = "auto"
-
-    def identity(self) -> dict[str, Any]:
-        """What determines the results (compared with config.json when a run directory is reused)."""
-        return {"preset": self.preset, "tasks": self.tasks, "seeds": self.seeds,
-                "groups": [{"name": g.name, "algo": g.algo, "static": g.static,
-                            "points": [_hp_json(p) for p in g.points], "labels": g.labels}
-                           for g in self.groups]}
-
-    def to_json(self) -> dict[str, Any]:
-        return {"version": 1, "command": "python -m experiments.sweep " + " ".join(self.argv),
-                **self.identity(), "checkpoint_every": self.checkpoint_every,
-                "reference": self.reference}
-
-    def static_config(self, group: GroupSpec, task: str) -> config.StaticConfig:
-        return config.default_static(group.algo, task, **group.static)
-
-
-def _hp_json(p: dict[str, Any]) -> dict[str, Any]:
-    return {k: (None if (isinstance(v, float) and math.isinf(v)) else v) for k, v in p.items()}
-
-
-def hp_from_json(p: dict[str, Any]) -> dict[str, Any]:
-    return {k: (math.inf if v is None else float(v)) for k, v in p.items()}
 
 
 # ----------------------------------------------------------------------------------------- parsing
@@ -295,10 +243,14 @@ def parse(argv: list[str]) -> SweepSpec:
     if distributed not in ("on", "off", "auto"):
         raise UsageError(f"distributed={distributed!r} is not valid; valid choices: auto, on, off")
 
+    tensorboard = words.get("tensorboard", "on")
+    if tensorboard not in ("on", "off"):
+        raise UsageError(f"tensorboard={tensorboard!r} is not valid; valid choices: on, off")
+
     spec = SweepSpec(preset=preset.name if preset else None, tasks=tasks, seeds=seeds, groups=groups,
                      out="", checkpoint_every=checkpoint_every, progress=progress,
                      reference=preset.reference if preset else {}, argv=list(argv),
-                     devices=devices, distributed=distributed)
+                     devices=devices, distributed=distributed, tensorboard=tensorboard == "on")
     if "out" in words:
         spec.out = words["out"]
     else:
@@ -386,7 +338,7 @@ def main(argv: list[str] | None = None) -> int:
     from experiments import runner  # heavy imports (jax programs) only once the words are valid
     try:
         spec = parse(argv)
-        runner.check_run_dir(spec)
+        runner.check_outputs(spec)
     except ConfigError as e:
         print(f"error: {e}\n(python -m experiments.sweep help lists the keys)", file=sys.stderr)
         raise SystemExit(2)

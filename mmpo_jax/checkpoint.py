@@ -18,6 +18,7 @@ from __future__ import annotations
 import json
 import math
 import os
+import sys
 from typing import Any
 
 import jax
@@ -53,6 +54,39 @@ def _to_storable(tree: Any) -> dict[str, np.ndarray]:
         if x.size:
             out[f"leaf_{i:05d}"] = x
     return out
+
+
+def _is_closed_loop_wakeup(unraisable: Any) -> bool:
+    """A RuntimeError('Event loop is closed') raised by asyncio's call_soon_threadsafe."""
+    exc, tb = unraisable.exc_value, unraisable.exc_traceback
+    if not (isinstance(exc, RuntimeError) and str(exc) == "Event loop is closed"):
+        return False
+    while tb is not None:
+        if tb.tb_frame.f_code.co_name == "call_soon_threadsafe":
+            return True
+        tb = tb.tb_next
+    return False
+
+
+def _drop_closed_loop_wakeups() -> None:
+    """Silence the tracebacks that follow a failed read, and only those.
+
+    When one leaf of a corrupt checkpoint fails to read, orbax's `asyncio.run` ends and closes its
+    event loop while tensorstore is still reading the other leaves; each of those reads, when it
+    completes, tries to wake the closed loop from a tensorstore thread and raises
+    RuntimeError('Event loop is closed'), which Python prints as an "Exception ignored" traceback
+    after the clear CheckpointError. This hook drops exactly those (see `_is_closed_loop_wakeup`)
+    and hands every other unraisable exception to the hook that was installed before. Idempotent."""
+    previous = sys.unraisablehook
+    if getattr(previous, "_drops_closed_loop_wakeups", False):
+        return
+
+    def hook(unraisable):
+        if not _is_closed_loop_wakeup(unraisable):
+            previous(unraisable)
+
+    hook._drops_closed_loop_wakeups = True
+    sys.unraisablehook = hook
 
 
 def _describe(tree: Any) -> dict[str, str]:
@@ -158,6 +192,7 @@ class Checkpointer:
         if d:
             raise CheckpointError(f"checkpoint {where} does not match the train state's structure:\n{d}")
         leaves, treedef = jax.tree.flatten(target)
+        _drop_closed_loop_wakeups()  # before the read: its stray wake-ups may come at any time after
         abstract = {f"leaf_{i:05d}": a for i, a in enumerate(map(_abstract, leaves)) if math.prod(a.shape)}
         try:
             raw = mngr.restore(step, args=ocp.args.Composite(

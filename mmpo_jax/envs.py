@@ -47,7 +47,7 @@ import jax
 import jax.numpy as jnp
 from flax import struct
 
-from mmpo_jax import small_linalg
+from mmpo_jax import quiet, small_linalg
 
 NAMES = (
     "halfcheetah",
@@ -155,6 +155,7 @@ class Env:
 
 def _mjx_swimmer_class():
     """Build the MJX swimmer class lazily so importing this module does not import brax."""
+    quiet.import_brax()
     from brax.envs.base import PipelineEnv, State
     from brax.io import mjcf
     from etils import epath
@@ -448,6 +449,7 @@ def make(
     if name == "swimmer":
         brax_env = _mjx_swimmer_class()(**options)
     else:
+        quiet.import_brax()
         from brax import envs as brax_envs
 
         brax_env = brax_envs.get_environment(name, backend="mjx", **options)
