@@ -443,7 +443,9 @@ def _own_hparams(algo: str, point: dict[str, Any]) -> list[str]:
 
 def _hp_cell(point: dict[str, Any], k: str) -> Any:
     v = point.get(k)
-    return "none" if k == "beta" and v is None else files.jsonable_back(v)
+    if k == "beta" and (v is None or v == math.inf):  # MMPO without the entropy term
+        return "none"
+    return files.jsonable_back(v)
 
 
 def summary_csv(data, rows=None) -> str:
