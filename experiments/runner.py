@@ -23,7 +23,6 @@ import tempfile
 import threading
 import time
 import warnings
-from typing import Any
 
 import jax
 import numpy as np
