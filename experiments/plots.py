@@ -92,13 +92,10 @@ def _steps_axis(ax) -> None:
 
 
 def _save_figure(fig, path: str, dpi: int) -> str:
-    """Write `fig` as PNG atomically (tmp file + rename), close it, return `path`."""
-    import matplotlib.pyplot as plt
-
+    """Write `fig` as PNG atomically (tmp file + rename), return `path`."""
     os.makedirs(os.path.dirname(path), exist_ok=True)
     tmp = path + ".tmp.png"
     fig.savefig(tmp, dpi=dpi)
-    plt.close(fig)
     os.replace(tmp, path)
     return path
 
@@ -118,8 +115,7 @@ def plot_alpha_pairs(data, metric: str, path: str, ylabel: str, title: str) -> s
     (a, 1 - a), each panel the pair and alpha = 0.5, mean over seeds with the std shaded.
     None when no f-PPO group has 0.5 and a mirrored pair among its points."""
     import matplotlib
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    from matplotlib.figure import Figure  # no pyplot: the caller's backend (e.g. a notebook's) stays
 
     groups = [g for g in data["groups"] if g["algo"] == "fppo" and metric in g["metrics"]
               and all("alpha" in p for p in g["points"])]
@@ -128,10 +124,10 @@ def plot_alpha_pairs(data, metric: str, path: str, ylabel: str, title: str) -> s
     if not pairs or not tasks:
         return None
     shown = sorted({a for pair in pairs for a in pair} | {0.5})
-    cmap = plt.get_cmap("tab10")
+    cmap = matplotlib.colormaps["tab10"]
     colors = {a: cmap(i % cmap.N) for i, a in enumerate(shown)}
-    fig, axes = plt.subplots(len(tasks), len(pairs), figsize=(4.4 * len(pairs), 2.7 * len(tasks) + 1.0),
-                             squeeze=False)
+    fig = Figure(figsize=(4.4 * len(pairs), 2.7 * len(tasks) + 1.0))
+    axes = fig.subplots(len(tasks), len(pairs), squeeze=False)
     for r, task in enumerate(tasks):
         for col, pair in enumerate(pairs):
             ax = axes[r, col]
@@ -161,21 +157,21 @@ def plot_alpha_pairs(data, metric: str, path: str, ylabel: str, title: str) -> s
 
 def plot_metric(data, metric: str, path: str, ylabel: str, title: str) -> str | None:
     import matplotlib
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    from matplotlib.figure import Figure  # no pyplot: the caller's backend (e.g. a notebook's) stays
 
     tasks = [t for t in data["tasks"] if any(metric in g["metrics"] for g in data["groups"] if g["task"] == t)]
     if not tasks:
         return None
     labels = labels_in_order(data)
-    cmap = plt.get_cmap("tab10" if len(labels) <= 10 else "tab20")
+    cmap = matplotlib.colormaps["tab10" if len(labels) <= 10 else "tab20"]
     colors = {lab: cmap(i % cmap.N) for i, lab in enumerate(labels)}
     ncols = min(len(tasks), 4 if len(tasks) != 6 else 3)
     nrows = math.ceil(len(tasks) / ncols)
     width = max(4.6 * ncols, 9.0)
     legend_cols = max(1, min(3, int(width // 3.2)))
     legend_h = 0.25 * math.ceil(len(labels) / legend_cols) + 0.2
-    fig, axes = plt.subplots(nrows, ncols, figsize=(width, 3.5 * nrows + 0.6 + legend_h), squeeze=False)
+    fig = Figure(figsize=(width, 3.5 * nrows + 0.6 + legend_h))
+    axes = fig.subplots(nrows, ncols, squeeze=False)
     n_seeds = set()
     for i, (ax, task) in enumerate(zip(axes.flat, tasks)):
         for g in (g for g in data["groups"] if g["task"] == task):

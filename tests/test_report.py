@@ -4,6 +4,7 @@ kept apart, merging runs split by task, plots written."""
 import json
 import math
 import os
+import re
 
 import numpy as np
 import pytest
@@ -186,10 +187,13 @@ def test_notebook_runs_on_a_run_directory(tmp_path, monkeypatch):
     monkeypatch.chdir(os.path.join(os.path.dirname(__file__), ".."))
     g = {}
     for c in nb["cells"]:
-        if c["cell_type"] == "code":
-            src = "".join(c["source"]).replace('RUN_DIRS = ["runs/quick"]', f"RUN_DIRS = [{d!r}]")
+        if c["cell_type"] == "code" and "train_grid(" not in "".join(c["source"]):  # not the training example
+            src = re.sub(r"RUN_DIRS = \[[^]]*\]", f"RUN_DIRS = [{d!r}]", "".join(c["source"]), count=1)
+            src = "\n".join(line for line in src.split("\n") if not line.startswith("%"))  # IPython magics
             exec(compile(src, "explore_run.ipynb", "exec"), g)
     assert g["data"]["tasks"] == ["hopper"]
+    assert any(o.get("output_type") == "display_data" and "image/png" in o.get("data", {})
+               for c in nb["cells"] for o in c.get("outputs", [])), "committed without its figures"
 
 
 def test_kl_panels_use_a_log_axis_with_a_floor():
