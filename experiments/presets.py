@@ -112,10 +112,10 @@ _TABLE_3_4 = {
 # trpo_mpi `run_mujoco` (32-32 tanh MlpPolicy; max_kl 0.01, cg_iters 10, cg_damping 0.1, vf_stepsize 1e-3,
 # vf_iters 5, T=1024, gamma 0.99, lambda 0.98: the trpo defaults of mmpo_jax.config) and ppo1 `run_mujoco`
 # (64-64 tanh; T=2048, 10 epochs of 64, lr 3e-4 and clip 0.2 linearly annealed, one Adam over the policy
-# and value losses with the value loss unweighted and no gradient clipping). Both used ppo1's observation
+# and value losses with the plain value loss unweighted and no gradient clipping). Both used ppo1's observation
 # filter (clipped at +-5), raw rewards and advantages standardised per batch.
 BASELINES_TRPO = {"hidden": [32, 32], "activation": "tanh", "data": "ppo1"}
-BASELINES_PPO = {"activation": "tanh", "data": "ppo1", "anneal": True}
+BASELINES_PPO = {"activation": "tanh", "data": "ppo1", "anneal": True, "value_clip": False}
 BASELINES_PPO_HP = {"value_coef": 1.0, "max_grad_norm": math.inf}
 
 FPPO_ALPHAS = (-4.0, 5.0, -1.0, 2.0, 0.0, 1.0, 0.5)  # the order of Fig. 4.2's panels

@@ -33,7 +33,7 @@ MEAN_OUTPUTS = ("linear", "tanh")
 DATA_HANDLING = ("vecnormalize", "ppo1")
 # StaticConfig fields added after runs were first checkpointed, with the value those runs implicitly had.
 ADDED_FIELDS = {"action_bounds": "clip", "learner_unroll": 1, "solver_iterations": None, "activation": "relu",
-                "mean_output": "linear", "data": "vecnormalize"}
+                "mean_output": "linear", "data": "vecnormalize", "value_clip": True}
 
 
 def _key(kind: str, choices: tuple[str, ...] = ()):
@@ -67,6 +67,8 @@ class StaticConfig:
         running std of the discounted return, advantages normalised per minibatch) or "ppo1"
         (OpenAI baselines ppo1 / trpo_mpi: observations clipped at +-5, raw rewards, advantages
         normalised once per batch). "ppo1" turns reward scaling off whatever `scale_reward` says.
+      value_clip: PPO-clip's value loss: True, baselines ppo2's clipped one,
+        0.5 max((V-R)^2, (V_old + clip(V - V_old, -c, c) - R)^2); False, the plain (V-R)^2 of ppo1.
       mmpo_update: "sequential" (Algorithm 1: the KL step at the theta after the surrogate step)
         or "simultaneous" (both gradients at the same theta).
       divergence: TRPO's constraint, "kl" or "alpha" (the f-constrained variant).
@@ -110,6 +112,7 @@ class StaticConfig:
     activation: str = _key("choice", ACTIVATIONS)("relu")
     mean_output: str = _key("choice", MEAN_OUTPUTS)("linear")
     data: str = _key("choice", DATA_HANDLING)("vecnormalize")
+    value_clip: bool = _key("bool")(True)
 
     @property
     def obs_clip(self) -> float:

@@ -225,7 +225,25 @@ def test_fig36_baselines_are_the_baselines_scripts_settings():
     hp = config.default_hparams("trpo", **groups["trpo"].points[0])
     assert (hp.delta, hp.damping, hp.lr_value, hp.lam) == (0.01, 0.1, 1e-3, 0.98)
     ppo = config.default_static("ppo", "hopper", **groups["ppo"].static)
-    assert (tuple(ppo.hidden), ppo.activation, ppo.data, ppo.anneal, ppo.epochs, ppo.minibatch_size) == \
-        ((64, 64), "tanh", "ppo1", True, 10, 64)
+    assert (tuple(ppo.hidden), ppo.activation, ppo.data, ppo.anneal, ppo.epochs, ppo.minibatch_size, ppo.value_clip) == \
+        ((64, 64), "tanh", "ppo1", True, 10, 64, False)
     php = config.default_hparams("ppo", **groups["ppo"].points[0])
     assert php.value_coef == 1.0 and math.isinf(php.max_grad_norm)
+
+
+def test_value_clip_off_gives_ppo1s_plain_value_loss_and_changes_nothing_else():
+    from mmpo_jax.algorithms import ppo
+
+    nets = make_networks(3, 2)
+    batch = _toy_batch(jax.random.PRNGKey(19))._replace(returns=100.0 + jnp.zeros((128,)))  # far from V_old = 0
+    hp = config.default_hparams("ppo", lr=1e-2).as_arrays()
+    out = {}
+    for clip_v in (True, False):
+        algo = ppo.make(toy_static("ppo", minibatch_size=32, epochs=1, value_clip=clip_v), nets)
+        state = algo.init(jax.random.PRNGKey(20), hp)
+        out[clip_v] = algo.update(state, batch, hp, jax.random.PRNGKey(21), jnp.float32(0.0))
+    v_clip, v_plain = out[True][1]["loss_value"], out[False][1]["loss_value"]
+    # the clipped loss is 0.5 max(...) >= 0.5 (V - R)^2; the plain one is mean (V - R)^2 (about 1e4 here)
+    assert float(v_plain) > 5e3 and float(v_clip) > 2.5e3
+    # and the value network follows a different gradient
+    assert not np.allclose(out[True][0].value["params"]["Dense_2"]["bias"], out[False][0].value["params"]["Dense_2"]["bias"])

@@ -5,7 +5,8 @@ over the policy and a separate value network ("copy"), loss = -objective + value
 global gradient-norm clip `max_grad_norm`, advantages normalised per minibatch (per batch with
 `data="ppo1"`).
 - `ppo` (clip): objective min(r A, clip(r, 1-c, 1+c) A); baselines' clipped value loss
-  0.5 * max((V-R)^2, (V_old + clip(V-V_old, -c, c) - R)^2); with `static.anneal` the learning rate
+  0.5 * max((V-R)^2, (V_old + clip(V-V_old, -c, c) - R)^2) (`static.value_clip`; off: ppo1's plain
+  mean (V-R)^2, which follows returns of any scale); with `static.anneal` the learning rate
   and the clip range fall linearly to 0 over training (thesis Sec. 3.4.3: clip = 0.2 m).
 - `ppo_kl`: objective mean(r A) - beta_kl * mean(KL(pi_theta || pi_old)) (Eq. 2.6) with the plain
   value loss; after each iteration beta_kl halves when the mean KL d < kl_target / 1.5 and doubles
@@ -66,7 +67,8 @@ def make(static, nets: Networks, adaptive_kl: bool = False) -> base.Algorithm:
             v_loss, _ = losses.value_loss(v, mb.returns)
         else:
             obj, _ = losses.ppo_clip_objective(log_ratio, adv, clip)
-            v_loss = clipped_value_loss(v, mb.value_old, mb.returns, clip)
+            v_loss = (clipped_value_loss(v, mb.value_old, mb.returns, clip) if static.value_clip
+                      else losses.value_loss(v, mb.returns)[0])
         return -obj + hp.value_coef * v_loss, {"loss_policy": -obj, "loss_value": v_loss}
 
     def minibatch(state: base.AlgoState, mb: base.Batch, hp, lr, clip):

@@ -1,0 +1,228 @@
+"""The defaults ablation: which level of each open choice the library's MMPO and f-PPO use, decided
+from run directories by a fixed rule.
+
+    python -m experiments.ablation RUN_DIR [RUN_DIR ...] --out results/ablation
+
+Each run directory is a sweep of one task (`results/ablation/run.sh` makes them). An *arm* is one
+setting of the factors `lr_decay`, `kl_direction` (grid points of a sweep), `data` and `mean_output`
+(static keys of a sweep); a *cell* is one task x base configuration (MMPO eps=0.015, MMPO+Ent
+eps=0.02 beta=-0.003, f-PPO alpha=-1). For a factor with the default level a and the alternative b,
+each cell compares the sampled-action final returns of all seeds with b against all seeds with a, the
+other factors held at the given context, seeds pooled over the `pool` factors.
+
+The rule (`decide`): d = mean(b) - mean(a), divided by the task's span (the best arm's mean on that
+task minus the uniform-random return). b replaces a when the 90% bootstrap interval of the mean of d
+over all cells lies above 0 and no cell is "worse" (its own 90% interval entirely below -0.1);
+otherwise a stays. Bootstrap: each side's seeds resampled with replacement, 4000 times.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import sys
+from typing import Any
+
+import numpy as np
+
+from experiments import files, presets, report
+
+FACTORS = ("lr_decay", "kl_direction", "data", "mean_output")
+LEVEL_NAMES = {"lr_decay": {0.0: "constant", 1.0: "linear"}, "kl_direction": {0.0: "new_old", 1.0: "old_new"}}
+MARGIN, LEVEL, RESAMPLES = 0.1, 0.9, 4000
+
+
+def base_label(algo: str, hp: dict[str, Any]) -> str:
+    """The configuration a cell is about, without the ablated factors: 'MMPO (eps=0.015)'."""
+    keys = {"mmpo": ("eps", "beta"), "fppo": ("alpha",)}.get(algo, ())
+    return presets.point_label(algo, {k: hp[k] for k in keys})
+
+
+def arms(data: dict[str, Any]) -> list[dict[str, Any]]:
+    """Every (task, configuration, factor levels) of loaded runs with its finite seeds' scores and KL
+    statistics: one dict per grid point of every group."""
+    out = []
+    for g in data["groups"]:
+        static = report.effective_static(g)
+        for c, hp in enumerate(g["points"]):
+            hp = {k: (math.inf if v is None else v) for k, v in hp.items()}
+            ok = ~np.asarray(g["nan"][c], bool)
+            arm = {"task": g["task"], "algo": g["algo"], "base": base_label(g["algo"], hp),
+                   "lr_decay": float(hp.get("lr_decay", 0.0)), "kl_direction": float(hp.get("kl_direction", 0.0)),
+                   "data": static.get("data", "vecnormalize"), "mean_output": static.get("mean_output", "linear"),
+                   "scores": report._finite_seeds(g["sampled"][c], ok), "eps": hp.get("eps"),
+                   "seeds": int(ok.sum())}
+            arm.update(kl_stats(g["metrics"], c, hp) if g["algo"] == "mmpo" and g["metrics"] else {})
+            out.append(arm)
+    return out
+
+
+def kl_stats(metrics: dict[str, np.ndarray], c: int, hp: dict[str, Any]) -> dict[str, float]:
+    """KL per update in the direction the ramp bounds: the share of iterations (all seeds) with
+    KL <= 1.5 eps, its mean over the last 10% of iterations, and the share of minibatches with the ramp
+    active over the last 10%. metrics: [C, S, I] arrays."""
+    kl = metrics["kl_old_new" if hp.get("kl_direction", 0.0) > 0.5 else "kl"][c]  # [S, I]
+    tail = max(1, kl.shape[-1] // 10)
+    with np.errstate(invalid="ignore"):
+        return {"kl_within_1.5eps": float(np.mean(kl <= 1.5 * hp["eps"])),
+                "kl_last10": float(np.nanmean(kl[:, -tail:])),
+                "ramp_active_last10": float(np.nanmean(metrics["kl_ramp_active"][c][:, -tail:]))}
+
+
+def _select(all_arms, task, base, fixed):
+    return [a for a in all_arms if a["task"] == task and a["base"] == base
+            and all(a[k] == v for k, v in fixed.items())]
+
+
+def compare(all_arms, random: dict[str, float], factor: str, a: Any, b: Any, context: dict[str, Any],
+            seed: int = 0) -> dict[str, Any]:
+    """Cells of b vs a for `factor` (other factors fixed at `context`, the rest pooled) and the verdict."""
+    rng = np.random.default_rng(seed)
+    cells, boots = [], []
+    for task in dict.fromkeys(x["task"] for x in all_arms):
+        best = max(float(x["scores"].mean()) for x in all_arms if x["task"] == task and x["scores"].size)
+        span = best - random[task]["mean"]
+        for base in dict.fromkeys(x["base"] for x in all_arms if x["task"] == task):
+            xa = _select(all_arms, task, base, {**context, factor: a})
+            xb = _select(all_arms, task, base, {**context, factor: b})
+            sa = np.concatenate([x["scores"] for x in xa]) if xa else np.zeros(0)
+            sb = np.concatenate([x["scores"] for x in xb]) if xb else np.zeros(0)
+            if sa.size < 2 or sb.size < 2 or not span > 0:
+                continue
+            boot = (sb[rng.integers(0, sb.size, (RESAMPLES, sb.size))].mean(1)
+                    - sa[rng.integers(0, sa.size, (RESAMPLES, sa.size))].mean(1)) / span
+            q = (1 - LEVEL) / 2
+            lo, hi = float(np.quantile(boot, q)), float(np.quantile(boot, 1 - q))
+            cells.append({"task": task, "base": base, "n_a": int(sa.size), "n_b": int(sb.size),
+                          "mean_a": float(sa.mean()), "std_a": float(sa.std()), "mean_b": float(sb.mean()),
+                          "std_b": float(sb.std()), "d": float((sb.mean() - sa.mean()) / span), "lo": lo, "hi": hi,
+                          "verdict": "better" if lo > 0 else "worse" if hi < -MARGIN else "not shown"})
+            boots.append(boot)
+    if not cells:
+        return {"factor": factor, "a": a, "b": b, "context": context, "cells": [], "choice": a}
+    avg = np.mean(np.stack(boots), axis=0)
+    q = (1 - LEVEL) / 2
+    avg_lo, avg_hi = float(np.quantile(avg, q)), float(np.quantile(avg, 1 - q))
+    adopt = avg_lo > 0 and not any(c["verdict"] == "worse" for c in cells)
+    return {"factor": factor, "a": a, "b": b, "context": context, "cells": cells,
+            "mean_d": float(np.mean([c["d"] for c in cells])), "mean_lo": avg_lo, "mean_hi": avg_hi,
+            "choice": b if adopt else a}
+
+
+def name(factor: str, level: Any) -> str:
+    return LEVEL_NAMES.get(factor, {}).get(level, str(level))
+
+
+def comparison_markdown(r: dict[str, Any]) -> list[str]:
+    f, a, b = r["factor"], r["a"], r["b"]
+    ctx = ", ".join(f"{k}={name(k, v)}" for k, v in r["context"].items()) or "none"
+    lines = [f"### `{f}`: {name(f, b)} vs {name(f, a)} (held: {ctx})", ""]
+    if not r["cells"]:
+        return lines + ["No cell has both levels.", ""]
+    lines += [f"Mean normalised difference over {len(r['cells'])} cells: {r['mean_d']:+.3f} "
+              f"(90% interval {r['mean_lo']:+.3f} to {r['mean_hi']:+.3f}). **Choice: {name(f, r['choice'])}.**", "",
+              f"| task | configuration | {name(f, a)} (n) | {name(f, b)} (n) | d / span | 90% interval | verdict |",
+              "|---|---|---:|---:|---:|---|---|"]
+    for c in r["cells"]:
+        lines.append(f"| {report.task_name(c['task'])} | {c['base']} | {c['mean_a']:.2f} ± {c['std_a']:.2f} ({c['n_a']}) "
+                     f"| {c['mean_b']:.2f} ± {c['std_b']:.2f} ({c['n_b']}) | {c['d']:+.3f} | {c['lo']:+.3f} to {c['hi']:+.3f} "
+                     f"| {c['verdict']} |")
+    return lines + [""]
+
+
+def thesis_markdown(all_arms, defaults: dict[str, Any]) -> list[str]:
+    """MMPO and MMPO+Ent at the chosen defaults against Table 3.4, with the KL statistics."""
+    ref = presets.PRESETS["table3.4"].reference["final"]
+    lines = ["| task | configuration | this library (n) | thesis | at or above | KL <= 1.5 eps | KL, last 10% | ramp active, last 10% |",
+             "|---|---|---:|---:|---|---:|---:|---:|"]
+    for x in all_arms:
+        if x["algo"] != "mmpo" or any(x[k] != v for k, v in defaults.items()) or not x["scores"].size:
+            continue
+        th = ref.get(x["task"], {}).get(x["base"])
+        m, s = float(x["scores"].mean()), float(x["scores"].std())
+        lines.append(f"| {report.task_name(x['task'])} | {x['base']} | {m:.2f} ± {s:.2f} ({x['seeds']}) "
+                     f"| {th[0]:.2f} ± {th[1]:.2f} | {'yes' if th and m >= th[0] else 'no'} "
+                     f"| {x['kl_within_1.5eps']:.1%} | {x['kl_last10']:.4f} | {x['ramp_active_last10']:.1%} |")
+    return lines + [""]
+
+
+def analyse(run_dirs: list[str]) -> dict[str, Any]:
+    runs = [report.load([d]) for d in run_dirs]  # one by one: arms of a task live in several directories
+    all_arms = [x for r in runs for x in arms(r)]
+    data = {"random": {t: r["random"][t] for r in runs for t in r["tasks"]},
+            "device": ", ".join(dict.fromkeys(r["device"] for r in runs))}
+    base_ctx = {"data": "vecnormalize", "mean_output": "linear"}
+    out = {"device": data["device"], "dirs": run_dirs, "comparisons": []}
+    mmpo_arms = [x for x in all_arms if x["algo"] == "mmpo"]
+    fppo_arms = [x for x in all_arms if x["algo"] == "fppo"]
+    sched = compare(mmpo_arms, data["random"], "lr_decay", 0.0, 1.0, base_ctx)
+    sched_f = compare(fppo_arms, data["random"], "lr_decay", 0.0, 1.0, base_ctx)
+    kl = compare(mmpo_arms, data["random"], "kl_direction", 0.0, 1.0, {**base_ctx, "lr_decay": sched["choice"]})
+    chosen = {"lr_decay": sched["choice"], "fppo_lr_decay": sched_f["choice"], "kl_direction": kl["choice"]}
+    extra = []
+    for f, a, b in (("data", "vecnormalize", "ppo1"), ("mean_output", "linear", "tanh")):
+        held = {k: v for k, v in base_ctx.items() if k != f}
+        extra.append(compare(mmpo_arms, data["random"], f, a, b, {**held, "lr_decay": sched["choice"]}))
+    out["comparisons"] = [sched, sched_f, kl] + extra
+    out["defaults"] = {**chosen, **{r["factor"]: r["choice"] for r in extra}}
+    out["arms"] = [{k: (v.tolist() if isinstance(v, np.ndarray) else v) for k, v in x.items()} for x in all_arms]
+    return out
+
+
+def readme(result: dict[str, Any]) -> str:
+    all_arms = [{**x, "scores": np.asarray(x["scores"])} for x in result["arms"]]
+    d = result["defaults"]
+    lines = [
+        "# Which defaults MMPO and f-PPO use, and why", "",
+        f"Card: {result['device']}. Every run: 1e6 environment steps, 64 environments per run, 12 seeds per "
+        "arm, sampled-action score of the final policy over 20 episodes (the thesis' protocol).", "",
+        "Made by `bash results/ablation/run.sh RUNS` (the schedule x KL-direction grid of Table 3.4's two "
+        "configurations on all seven tasks, and f-PPO's schedule on three) and, for `data` and `mean_output`, "
+        "`python -m experiments.sweep preset=table3.4 env=TASK seeds=12 num_envs=64 lr_decay=1 "
+        "kl_direction=new_old,old_new data=ppo1` (or `mean_output=tanh`) on five tasks; the tables by "
+        "`python -m experiments.ablation RUNS/* --out results/ablation`.", "",
+        "## The rule", "",
+        "Per task x configuration (a cell): d = mean(b) - mean(a) over all seeds of each level, divided by the "
+        "task's span (best arm's mean - uniform-random return); the other factors held as stated, "
+        "seeds pooled over the factors not held. The alternative b replaces the default a when the 90% "
+        "bootstrap interval of the mean of d over all cells lies above 0 and no cell is \"worse\" (its "
+        f"interval entirely below -{MARGIN:g}); otherwise a stays. Order: the schedule first, then the KL "
+        "direction at the chosen schedule, then `data` and `mean_output` at both.", "",
+        "## Decisions", "",
+        f"- `lr_decay`: **{name('lr_decay', d['lr_decay'])}** for MMPO, "
+        f"**{name('lr_decay', d['fppo_lr_decay'])}** for f-PPO",
+        f"- `kl_direction`: **{name('kl_direction', d['kl_direction'])}**",
+        f"- `data`: **{d['data']}**; `mean_output`: **{d['mean_output']}**", "",
+        "## MMPO at these defaults against the thesis (Table 3.4)", "",
+        "KL columns: the ramp's divergence per update, over all seeds and iterations.", "",
+    ]
+    defaults_arm = {"lr_decay": d["lr_decay"], "kl_direction": d["kl_direction"], "data": d["data"],
+                    "mean_output": d["mean_output"]}
+    lines += thesis_markdown(all_arms, defaults_arm)
+    lines += ["## Comparisons", ""]
+    for r in result["comparisons"]:
+        lines += comparison_markdown(r)
+    return "\n".join(lines)
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(prog="python -m experiments.ablation", description=__doc__.split("\n\n")[0])
+    ap.add_argument("run_dirs", nargs="+")
+    ap.add_argument("--out", required=True, help="folder for README.md and ablation.json")
+    args = ap.parse_args(argv)
+    try:
+        result = analyse(args.run_dirs)
+    except (FileNotFoundError, KeyError, ValueError) as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    os.makedirs(args.out, exist_ok=True)
+    files.atomic_write_text(os.path.join(args.out, "ablation.json"), json.dumps(result, indent=1, default=str))
+    files.atomic_write_text(os.path.join(args.out, "README.md"), readme(result))
+    print(f"wrote {args.out}/README.md, ablation.json; defaults: {result['defaults']}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
