@@ -83,7 +83,7 @@ def compare(all_arms, random: dict[str, float], factor: str, a: Any, b: Any, con
     cells, boots = [], []
     for task in dict.fromkeys(x["task"] for x in all_arms):
         best = max(float(x["scores"].mean()) for x in all_arms if x["task"] == task and x["scores"].size)
-        span = best - random[task]["mean"]
+        span = best - random[task]
         for base in dict.fromkeys(x["base"] for x in all_arms if x["task"] == task):
             xa = _select(all_arms, task, base, {**context, factor: a})
             xb = _select(all_arms, task, base, {**context, factor: b})
@@ -132,18 +132,20 @@ def comparison_markdown(r: dict[str, Any]) -> list[str]:
     return lines + [""]
 
 
-def thesis_markdown(all_arms, defaults: dict[str, Any]) -> list[str]:
-    """MMPO and MMPO+Ent at the chosen defaults against Table 3.4, with the KL statistics."""
+def thesis_markdown(all_arms, defaults: dict[str, Any], random: dict[str, float]) -> list[str]:
+    """MMPO and MMPO+Ent at the chosen defaults against Table 3.4, with the KL statistics. The gap is
+    (ours - thesis) / (thesis - random): the share of the thesis' improvement over random missing."""
     ref = presets.PRESETS["table3.4"].reference["final"]
-    lines = ["| task | configuration | this library (n) | thesis | at or above | KL <= 1.5 eps | KL, last 10% | ramp active, last 10% |",
-             "|---|---|---:|---:|---|---:|---:|---:|"]
+    lines = ["| task | configuration | this library (n) | thesis | gap | KL <= 1.5 eps | KL, last 10% | ramp active, last 10% |",
+             "|---|---|---:|---:|---:|---:|---:|---:|"]
     for x in all_arms:
         if x["algo"] != "mmpo" or any(x[k] != v for k, v in defaults.items()) or not x["scores"].size:
             continue
         th = ref.get(x["task"], {}).get(x["base"])
         m, s = float(x["scores"].mean()), float(x["scores"].std())
+        gap = (m - th[0]) / (th[0] - random[x["task"]])
         lines.append(f"| {report.task_name(x['task'])} | {x['base']} | {m:.2f} ± {s:.2f} ({x['seeds']}) "
-                     f"| {th[0]:.2f} ± {th[1]:.2f} | {'yes' if th and m >= th[0] else 'no'} "
+                     f"| {th[0]:.2f} ± {th[1]:.2f} | {gap:+.0%} "
                      f"| {x['kl_within_1.5eps']:.1%} | {x['kl_last10']:.4f} | {x['ramp_active_last10']:.1%} |")
     return lines + [""]
 
@@ -151,7 +153,7 @@ def thesis_markdown(all_arms, defaults: dict[str, Any]) -> list[str]:
 def analyse(run_dirs: list[str]) -> dict[str, Any]:
     runs = [report.load([d]) for d in run_dirs]  # one by one: arms of a task live in several directories
     all_arms = [x for r in runs for x in arms(r)]
-    data = {"random": {t: r["random"][t] for r in runs for t in r["tasks"]},
+    data = {"random": {t: r["random"][t]["mean"] for r in runs for t in r["tasks"]},
             "device": ", ".join(dict.fromkeys(r["device"] for r in runs))}
     base_ctx = {"data": "vecnormalize", "mean_output": "linear"}
     out = {"device": data["device"], "dirs": run_dirs, "comparisons": []}
@@ -159,13 +161,16 @@ def analyse(run_dirs: list[str]) -> dict[str, Any]:
     fppo_arms = [x for x in all_arms if x["algo"] == "fppo"]
     sched = compare(mmpo_arms, data["random"], "lr_decay", 0.0, 1.0, base_ctx)
     sched_f = compare(fppo_arms, data["random"], "lr_decay", 0.0, 1.0, base_ctx)
-    kl = compare(mmpo_arms, data["random"], "kl_direction", 0.0, 1.0, {**base_ctx, "lr_decay": sched["choice"]})
+    kl_held = compare(mmpo_arms, data["random"], "kl_direction", 0.0, 1.0, {**base_ctx, "lr_decay": sched["choice"]})
+    # the decision: pooled over the data and mean_output arms too (more seeds where they ran)
+    kl = compare(mmpo_arms, data["random"], "kl_direction", 0.0, 1.0, {"lr_decay": sched["choice"]})
     chosen = {"lr_decay": sched["choice"], "fppo_lr_decay": sched_f["choice"], "kl_direction": kl["choice"]}
     extra = []
     for f, a, b in (("data", "vecnormalize", "ppo1"), ("mean_output", "linear", "tanh")):
         held = {k: v for k, v in base_ctx.items() if k != f}
         extra.append(compare(mmpo_arms, data["random"], f, a, b, {**held, "lr_decay": sched["choice"]}))
-    out["comparisons"] = [sched, sched_f, kl] + extra
+    out["comparisons"] = [sched, sched_f, kl_held, kl] + extra
+    out["random"] = data["random"]
     out["defaults"] = {**chosen, **{r["factor"]: r["choice"] for r in extra}}
     out["arms"] = [{k: (v.tolist() if isinstance(v, np.ndarray) else v) for k, v in x.items()} for x in all_arms]
     return out
@@ -179,28 +184,33 @@ def readme(result: dict[str, Any]) -> str:
         f"Card: {result['device']}. Every run: 1e6 environment steps, 64 environments per run, 12 seeds per "
         "arm, sampled-action score of the final policy over 20 episodes (the thesis' protocol).", "",
         "Made by `bash results/ablation/run.sh RUNS` (the schedule x KL-direction grid of Table 3.4's two "
-        "configurations on all seven tasks, and f-PPO's schedule on three) and, for `data` and `mean_output`, "
-        "`python -m experiments.sweep preset=table3.4 env=TASK seeds=12 num_envs=64 lr_decay=1 "
-        "kl_direction=new_old,old_new data=ppo1` (or `mean_output=tanh`) on five tasks; the tables by "
-        "`python -m experiments.ablation RUNS/* --out results/ablation`.", "",
+        "configurations on all seven tasks, and f-PPO's schedule on three) and `bash results/ablation/run.sh "
+        "RUNS 3600 inverted_pendulum,inverted_double_pendulum,reacher,hopper,swimmer variants` (`data=ppo1` "
+        "and `mean_output=tanh`); the tables by `python -m experiments.ablation RUNS/*/ --out results/ablation`. "
+        "`runs/` holds each sweep's config.json (its command), results.json and summary.md.", "",
         "## The rule", "",
         "Per task x configuration (a cell): d = mean(b) - mean(a) over all seeds of each level, divided by the "
         "task's span (best arm's mean - uniform-random return); the other factors held as stated, "
         "seeds pooled over the factors not held. The alternative b replaces the default a when the 90% "
         "bootstrap interval of the mean of d over all cells lies above 0 and no cell is \"worse\" (its "
         f"interval entirely below -{MARGIN:g}); otherwise a stays. Order: the schedule first, then the KL "
-        "direction at the chosen schedule, then `data` and `mean_output` at both.", "",
+        "direction at the chosen schedule (decided on the comparison that pools the `data` and `mean_output` "
+        "arms as well, which gives more seeds where those ran; the one with them held is shown beside it), "
+        "then `data` and `mean_output` at the chosen schedule.", "",
         "## Decisions", "",
         f"- `lr_decay`: **{name('lr_decay', d['lr_decay'])}** for MMPO, "
         f"**{name('lr_decay', d['fppo_lr_decay'])}** for f-PPO",
         f"- `kl_direction`: **{name('kl_direction', d['kl_direction'])}**",
         f"- `data`: **{d['data']}**; `mean_output`: **{d['mean_output']}**", "",
         "## MMPO at these defaults against the thesis (Table 3.4)", "",
-        "KL columns: the ramp's divergence per update, over all seeds and iterations.", "",
+        "Gap: (ours - thesis) / (thesis - random), 0 or more where this library reaches the thesis' mean. "
+        "KL columns: the ramp's divergence per update, over all seeds and iterations. What was varied to "
+        "close the gaps is the comparisons below: the schedule, the KL direction, the data handling and "
+        "the policy mean's output; all runs use 64 environments per run, where the thesis' code stepped one.", "",
     ]
     defaults_arm = {"lr_decay": d["lr_decay"], "kl_direction": d["kl_direction"], "data": d["data"],
                     "mean_output": d["mean_output"]}
-    lines += thesis_markdown(all_arms, defaults_arm)
+    lines += thesis_markdown(all_arms, defaults_arm, result["random"])
     lines += ["## Comparisons", ""]
     for r in result["comparisons"]:
         lines += comparison_markdown(r)

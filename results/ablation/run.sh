@@ -1,13 +1,17 @@
 #!/usr/bin/env bash
-# The ablation of results/ablation/README.md: one sweep process per task (and per f-PPO task) on one GPU,
-# sharing the card through MPS where nvidia-cuda-mps-control exists. Rerunning the same command resumes
-# every unfinished sweep from its last checkpoint.
-#   bash results/ablation/run.sh RUNS_DIR [SECONDS] [TASKS]
-# RUNS_DIR: where the run directories go; SECONDS: wall limit per process (default 3600); TASKS: comma
-# list (default all seven). Then: python -m results.ablation.analyse RUNS_DIR  (tables, README figures).
+# The runs behind results/ablation/README.md: one sweep process per task on one GPU, sharing the card
+# through MPS where nvidia-cuda-mps-control exists. Rerunning the same command resumes every unfinished
+# sweep from its last checkpoint.
+#   bash results/ablation/run.sh RUNS_DIR [SECONDS] [TASKS] [grid|variants]
+# grid (default): Table 3.4's two configurations x lr_decay 0,1 x kl_direction new_old,old_new on TASKS
+#   (default all seven), and f-PPO x lr_decay 0,1 on $FPPO_TASKS;
+# variants: data=ppo1 and mean_output=tanh at lr_decay=1 x both KL directions on TASKS (the README used
+#   inverted_pendulum,inverted_double_pendulum,reacher,hopper,swimmer).
+# SECONDS: wall limit per process (default 3600). Then: python -m experiments.ablation RUNS_DIR/*/ --out DIR
 set -u
 runs=${1:?RUNS_DIR}; limit=${2:-3600}
 tasks=${3:-inverted_pendulum,inverted_double_pendulum,reacher,hopper,swimmer,halfcheetah,walker2d}
+mode=${4:-grid}
 fppo_tasks=${FPPO_TASKS:-inverted_double_pendulum,reacher,hopper}
 common="seeds=${SEEDS:-12} num_envs=${NUM_ENVS:-64} total_steps=${TOTAL_STEPS:-1e6} progress=off"
 mkdir -p "$runs"
@@ -16,16 +20,20 @@ if command -v nvidia-cuda-mps-control >/dev/null; then
   export CUDA_MPS_PIPE_DIRECTORY=/tmp/mps-pipe CUDA_MPS_LOG_DIRECTORY=/tmp/mps-log
   mkdir -p $CUDA_MPS_PIPE_DIRECTORY $CUDA_MPS_LOG_DIRECTORY; nvidia-cuda-mps-control -d 2>/dev/null || true
 fi
-n=$(( $(echo "$tasks,$fppo_tasks" | tr ',' '\n' | grep -c .) ))
-export XLA_PYTHON_CLIENT_MEM_FRACTION=$(python3 -c "print(f'{0.9 / $n:.3f}')")
-for t in ${tasks//,/ }; do
-  timeout -k 5 "$limit" python3 -m experiments.sweep preset=table3.4 env=$t $common \
-    lr_decay=0,1 kl_direction=new_old,old_new out="$runs/mmpo-$t" > "$runs/mmpo-$t.log" 2>&1 &
-done
-for t in ${fppo_tasks//,/ }; do
-  [ -n "$t" ] || continue
-  timeout -k 5 "$limit" python3 -m experiments.sweep algo=fppo env=$t $common \
-    lr_decay=0,1 out="$runs/fppo-$t" > "$runs/fppo-$t.log" 2>&1 &
+jobs=()  # "name|sweep words"
+case $mode in
+  grid)
+    for t in ${tasks//,/ }; do jobs+=("mmpo-$t|preset=table3.4 env=$t lr_decay=0,1 kl_direction=new_old,old_new"); done
+    for t in ${fppo_tasks//,/ }; do jobs+=("fppo-$t|algo=fppo env=$t lr_decay=0,1"); done;;
+  variants)
+    for t in ${tasks//,/ }; do for v in data=ppo1 mean_output=tanh; do
+      jobs+=("mmpo-$t-${v/=/-}|preset=table3.4 env=$t lr_decay=1 kl_direction=new_old,old_new $v"); done; done;;
+  *) echo "mode $mode: valid choices: grid, variants" >&2; exit 2;;
+esac
+export XLA_PYTHON_CLIENT_MEM_FRACTION=$(python3 -c "print(f'{0.9 / ${#jobs[@]}:.3f}')")
+for j in "${jobs[@]}"; do
+  name=${j%%|*}; words=${j#*|}
+  timeout -k 5 "$limit" python3 -m experiments.sweep $words $common out="$runs/$name" > "$runs/$name.log" 2>&1 &
 done
 wait
 for f in "$runs"/*.log; do echo "== $f"; grep -E "done:|error|Error|resumed|finished" "$f" | tail -3; done

@@ -1,0 +1,42 @@
+"""experiments.ablation's decision rule on synthetic arms (no training)."""
+
+import numpy as np
+
+from experiments import ablation
+
+
+def arm(task, factor_levels, scores, base="MMPO (eps=0.015)"):
+    levels = {"lr_decay": 0.0, "kl_direction": 0.0, "data": "vecnormalize", "mean_output": "linear", **factor_levels}
+    return {"task": task, "algo": "mmpo", "base": base, "scores": np.asarray(scores, float), **levels}
+
+
+RANDOM = {"a": 0.0, "b": 0.0}
+
+
+def test_a_clear_improvement_on_every_cell_is_adopted():
+    rng = np.random.default_rng(0)
+    arms = [arm(t, {"lr_decay": d}, rng.normal(100.0 + 50.0 * d, 5.0, 12)) for t in "ab" for d in (0.0, 1.0)]
+    r = ablation.compare(arms, RANDOM, "lr_decay", 0.0, 1.0, {})
+    assert r["choice"] == 1.0 and r["mean_lo"] > 0
+    assert [c["verdict"] for c in r["cells"]] == ["better", "better"]
+    assert all(c["n_a"] == 12 and c["n_b"] == 12 for c in r["cells"])
+
+
+def test_noise_keeps_the_default_and_one_worse_cell_vetoes():
+    rng = np.random.default_rng(1)
+    noise = [arm(t, {"kl_direction": k}, rng.normal(100.0, 30.0, 12)) for t in "ab" for k in (0.0, 1.0)]
+    assert ablation.compare(noise, RANDOM, "kl_direction", 0.0, 1.0, {})["choice"] == 0.0
+    # b much better on task a, clearly worse on task b: the average is positive, the veto holds a
+    mixed = [arm("a", {"kl_direction": 0.0}, rng.normal(50, 1, 12)), arm("a", {"kl_direction": 1.0}, rng.normal(100, 1, 12)),
+             arm("b", {"kl_direction": 0.0}, rng.normal(100, 1, 12)), arm("b", {"kl_direction": 1.0}, rng.normal(80, 1, 12))]
+    r = ablation.compare(mixed, RANDOM, "kl_direction", 0.0, 1.0, {})
+    assert r["mean_lo"] > 0 and "worse" in [c["verdict"] for c in r["cells"]] and r["choice"] == 0.0
+
+
+def test_context_holds_other_factors_and_pools_the_rest():
+    rng = np.random.default_rng(2)
+    arms = [arm("a", {"lr_decay": d, "kl_direction": k, "data": data}, rng.normal(100, 5, 12))
+            for d in (0.0, 1.0) for k in (0.0, 1.0) for data in ("vecnormalize", "ppo1")]
+    held = ablation.compare(arms, {"a": 0.0}, "lr_decay", 0.0, 1.0, {"data": "vecnormalize"})
+    pooled = ablation.compare(arms, {"a": 0.0}, "lr_decay", 0.0, 1.0, {})
+    assert held["cells"][0]["n_a"] == 24 and pooled["cells"][0]["n_a"] == 48  # pooled over kl_direction (and data)
