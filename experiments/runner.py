@@ -8,7 +8,11 @@ Run directory:
   parts/<task>__<group>.npz, parts/random__<task>.json   finished pieces (a rerun skips them)
   metrics.npz, results.json, summary.md, summary.csv, normalized.csv, plots/*.png   (report.py)
 
-Test hook: MMPO_SWEEP_STOP_AFTER_CHUNKS=N acts like Ctrl-C right after the N-th checkpoint.
+Test hook: MMPO_SWEEP_STOP_AFTER_CHUNKS=N acts like Ctrl-C right after the N-th checkpoint;
+N:kill instead kills the process (SIGKILL) there, as an out-of-memory kill would.
+
+`run_sweep(spec, only=(task, group))` runs one piece and writes no report: the worker processes of
+experiments/workers.py run the pieces side by side, and their parent calls `finish` once.
 """
 
 from __future__ import annotations
@@ -103,7 +107,13 @@ def _fmt_time(s: float) -> str:
     return f"{s // 3600}h{s % 3600 // 60:02d}m" if s >= 3600 else f"{s // 60}m{s % 60:02d}s"
 
 
+RELAY_MARK = "\x1e"  # starts a progress line of a worker (progress=relay), for its parent to place
+
+
 class Progress:
+    """Progress lines and messages: mode on, off, auto (in place on a terminal) or relay (each
+    progress line on its own line, after RELAY_MARK: a worker's, read by experiments.workers)."""
+
     def __init__(self, mode: str):
         self.tty = sys.stdout.isatty()
         self.mode = mode
@@ -113,7 +123,9 @@ class Progress:
     def line(self, text: str) -> None:
         if self.mode == "off":
             return
-        if self.inplace:
+        if self.mode == "relay":
+            sys.stdout.write(RELAY_MARK + text + "\n")
+        elif self.inplace:
             sys.stdout.write("\r\033[K" + text)
             self._open = True
         else:
@@ -287,6 +299,8 @@ def run_job(spec: SweepSpec, task: str, group, runs: range, ck_dir: str, progres
                       c.total, t.run_s, t.run_iters, seen["nan"])
         stop["chunks"] += 1
         if stop["limit"] is not None and stop["chunks"] >= stop["limit"]:
+            if stop.get("kill"):
+                os.kill(os.getpid(), signal.SIGKILL)
             raise KeyboardInterrupt(f"{STOP_ENV}={stop['limit']}")
 
     try:
@@ -373,14 +387,8 @@ def _raise_interrupt(signum, frame):
     raise KeyboardInterrupt(f"signal {signum}")
 
 
-def run_sweep(spec: SweepSpec) -> int:
-    progress = Progress(spec.progress)
-    try:
-        place = make_placement(spec)  # before anything is created or computed
-    except UsageError as e:
-        print(f"error: {e}", file=sys.stderr)
-        raise SystemExit(2)
-    t_start = time.perf_counter()
+def prepare_run_dir(spec: SweepSpec) -> None:
+    """Create the run directory and its config.json (kept when it exists); exit 2 when it cannot be written."""
     cfg_path = os.path.join(spec.out, "config.json")
     try:
         os.makedirs(spec.out, exist_ok=True)
@@ -389,12 +397,26 @@ def run_sweep(spec: SweepSpec) -> int:
     except OSError as e:
         print(f"error: out={spec.out} cannot be written ({e.strerror or e}); choose another out=", file=sys.stderr)
         raise SystemExit(2)
-    if spec.tensorboard:
+
+
+def run_sweep(spec: SweepSpec, only: tuple[str, str] | None = None) -> int:
+    """Run every piece (task x group) not yet finished, then write the report; with `only`
+    (task, group name), that piece alone (and its task's random baseline when the group is the
+    first), without the report."""
+    progress = Progress(spec.progress)
+    try:
+        place = make_placement(spec)  # before anything is created or computed
+    except UsageError as e:
+        print(f"error: {e}", file=sys.stderr)
+        raise SystemExit(2)
+    t_start = time.perf_counter()
+    prepare_run_dir(spec)
+    if spec.tensorboard and only is None:
         progress.say(f"live curves: tensorboard --logdir {os.path.join(spec.out, tensorboard.SUBDIR)}")
     main_thread = threading.current_thread() is threading.main_thread()
     old_handler = signal.signal(signal.SIGTERM, _raise_interrupt) if main_thread else None  # kill = Ctrl-C
     try:
-        return _run_sweep(spec, progress, t_start, place)
+        return _run_sweep(spec, progress, t_start, place, only)
     finally:
         if main_thread:
             signal.signal(signal.SIGTERM, old_handler)
@@ -406,30 +428,42 @@ def _jobs(spec: SweepSpec):
             yield task, group, os.path.join(spec.out, "parts", f"{task}__{group.name}.npz")
 
 
-def _run_sweep(spec: SweepSpec, progress: Progress, t_start: float, place: Placement) -> int:
-    from experiments import report
+def ensure_random_baseline(spec: SweepSpec, task: str, progress: Progress) -> None:
+    """parts/random__<task>.json, computed unless it exists."""
+    rpath = os.path.join(spec.out, "parts", f"random__{task}.json")
+    if os.path.exists(rpath):
+        return
+    t0 = time.perf_counter()
+    rb = random_baseline(spec, task)
+    files.atomic_write_json(rpath, rb)
+    progress.say(f"[{task}] random-action baseline: {rb['mean']:.2f} ({rb['episodes']} episodes x "
+                 f"{len(spec.seeds)} seeds, {time.perf_counter() - t0:.1f} s with compile)")
 
+
+def _run_sweep(spec: SweepSpec, progress: Progress, t_start: float, place: Placement, only=None) -> int:
     limit = os.environ.get(STOP_ENV)
-    stop = {"chunks": 0, "limit": int(limit) if limit else None}
+    stop = {"chunks": 0, "limit": int(limit.split(":")[0]) if limit else None,
+            "kill": bool(limit) and limit.endswith(":kill")}
     if place.multi or len(place.devices) > 1:
         progress.say(f"process {place.process_index} of {place.process_count}: runs sharded over "
                      f"{len(place.devices)} {place.devices[0].platform} device(s)"
                      + (" (each host trains its block of every group's runs)" if place.multi else ""))
     try:
         for task in spec.tasks:
-            rpath = os.path.join(spec.out, "parts", f"random__{task}.json")
-            if place.process_index == 0 and not os.path.exists(rpath):
-                t0 = time.perf_counter()
-                rb = random_baseline(spec, task)
-                files.atomic_write_json(rpath, rb)
-                progress.say(f"[{task}] random-action baseline: {rb['mean']:.2f} ({rb['episodes']} episodes x "
-                             f"{len(spec.seeds)} seeds, {time.perf_counter() - t0:.1f} s with compile)")
+            if only is not None and task != only[0]:
+                continue
+            if place.process_index == 0 and (only is None or only[1] == spec.groups[0].name):
+                ensure_random_baseline(spec, task, progress)
             for group in spec.groups:
+                if only is not None and group.name != only[1]:
+                    continue
                 part_path = os.path.join(spec.out, "parts", f"{task}__{group.name}.npz")
                 if os.path.exists(part_path):
                     progress.say(f"[{task}/{group.name}] already finished (parts/{os.path.basename(part_path)})")
                     continue
                 _run_share(spec, task, group, part_path, place, progress, stop)
+        if only is not None:
+            return 0
         if place.multi:
             if place.process_index != 0:
                 progress.say(f"{place.host_name()}: this host's runs are done; process 0 merges the parts "
@@ -447,6 +481,14 @@ def _run_sweep(spec: SweepSpec, progress: Progress, t_start: float, place: Place
     except TimeoutError as e:
         print(f"error: {e}; rerun the same command on process 0 once the other hosts are done", file=sys.stderr)
         return 1
+    finish(spec, progress, t_start)
+    return 0
+
+
+def finish(spec: SweepSpec, progress: Progress, t_start: float) -> None:
+    """Every piece is finished: metrics.npz, results.json, the report and its summary on the console."""
+    from experiments import report
+
     assemble(spec.out)
     paths = report.write_report(spec.out)
     progress.say(f"total wall time {time.perf_counter() - t_start:.1f} s")
@@ -456,7 +498,6 @@ def _run_sweep(spec: SweepSpec, progress: Progress, t_start: float, place: Place
     progress.say(f"summary: {tables[0]}  (also {', '.join(os.path.basename(p) for p in tables[1:])})\n"
                  f"plots:   {', '.join(plots)}\n"
                  f"regenerate with: python -m experiments.report {spec.out}")
-    return 0
 
 
 def _run_share(spec, task, group, part_path, place: Placement, progress, stop) -> None:

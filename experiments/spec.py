@@ -15,7 +15,8 @@ from mmpo_jax import config
 from mmpo_jax.config import ConfigError
 
 # keys that do not change results: allowed to differ when a run directory is resumed
-NON_IDENTITY = ("out", "name", "checkpoint_every", "progress", "devices", "distributed", "tensorboard")
+NON_IDENTITY = ("out", "name", "checkpoint_every", "progress", "devices", "distributed", "tensorboard",
+                "workers")
 
 
 class UsageError(ConfigError):
@@ -46,6 +47,7 @@ class SweepSpec:
     devices: str | int = "all"      # placement only: results do not depend on it
     distributed: str = "auto"
     tensorboard: bool = True        # event files under <out>/tensorboard/ as each chunk finishes
+    workers: str | int = 1          # "auto" or a count: pieces run side by side (experiments.workers)
 
     def identity(self) -> dict[str, Any]:
         """What determines the results (compared with config.json when a run directory is reused)."""

@@ -42,6 +42,11 @@ GENERAL_KEYS = {
     "progress": "on, off or auto (auto: in-place line on a terminal, one line per chunk otherwise)",
     "devices": "all (default: every local device) or a count: the runs (configs x seeds) are sharded over them; 1 = no sharding",
     "distributed": "auto (default), on or off: jax.distributed over several hosts, each training a block of the runs (docs/MULTI_GPU.md)",
+    "workers": "auto (default) or a count: the task x group programs run side by side as worker processes "
+               "on one GPU (through an MPS daemon where one can be started), each with 0.9/N of its memory "
+               "and one device, into one run directory and report; auto: one per program on a host with "
+               "one GPU (at most 8), else 1 (CPU: 1, one process as ever); N > 1 needs devices=1 or all "
+               "and distributed off",
     "tensorboard": "on (default) or off: TensorBoard event files under <out>/tensorboard/, one run per grid point x seed, "
                    "written as each chunk finishes (tensorboard --logdir runs/)",
 }
@@ -245,6 +250,19 @@ def parse(argv: list[str]) -> SweepSpec:
     if distributed not in ("on", "off", "auto"):
         raise UsageError(f"distributed={distributed!r} is not valid; valid choices: auto, on, off")
 
+    workers = words.get("workers", "auto")
+    if workers != "auto":
+        try:
+            workers = _parse_int("workers", workers)
+        except UsageError:
+            raise UsageError(f"workers={workers!r} is not valid; expected auto or an integer >= 1") from None
+        if workers > 1 and devices not in ("all", 1):
+            raise UsageError(f"workers={workers} with devices={devices}: each worker uses one device; "
+                             f"use devices=1 (or all) with workers, or workers=1 to shard over {devices} devices")
+        if workers > 1 and distributed == "on":
+            raise UsageError(f"workers={workers} with distributed=on: workers share one host's GPU; "
+                             f"use workers=1 with distributed=on")
+
     tensorboard = words.get("tensorboard", "on")
     if tensorboard not in ("on", "off"):
         raise UsageError(f"tensorboard={tensorboard!r} is not valid; valid choices: on, off")
@@ -252,7 +270,8 @@ def parse(argv: list[str]) -> SweepSpec:
     spec = SweepSpec(preset=preset.name if preset else None, tasks=tasks, seeds=seeds, groups=groups,
                      out="", checkpoint_every=checkpoint_every, progress=progress,
                      reference=preset.reference if preset else {}, argv=list(argv),
-                     devices=devices, distributed=distributed, tensorboard=tensorboard == "on")
+                     devices=devices, distributed=distributed, tensorboard=tensorboard == "on",
+                     workers=workers)
     if "out" in words:
         spec.out = words["out"]
     else:
@@ -348,7 +367,15 @@ def main(argv: list[str] | None = None) -> int:
         print("no arguments: running the thesis' MMPO (Table A.1, eps=0.015, no entropy term) on "
               "InvertedPendulum with 6 seeds x 1e6 steps. Try `python -m experiments.sweep help`, "
               "or preset=table3.4 / table3.3 / fig3.6 / fig4.2.")
+    from experiments import workers
+    try:
+        count = workers.resolve(spec)
+    except ConfigError as e:
+        print(f"error: {e}", file=sys.stderr)
+        raise SystemExit(2)
     print(describe(spec), flush=True)
+    if count > 1:
+        return workers.run(spec, count)
     return runner.run_sweep(spec)
 
 

@@ -1,0 +1,324 @@
+"""`workers=N|auto`: a sweep's pieces (one task x one algorithm group each: one compiled program)
+run side by side as worker processes on one GPU, into one run directory with one report.
+
+The parent plans the pieces not yet finished (no parts/<task>__<group>.npz), starts up to N
+children `python -m experiments.workers TASK GROUP <the sweep's words>` (each runs that piece
+alone through `runner.run_sweep(spec, only=...)`: its checkpoints, its part file, and the task's
+random baseline when the group is the first), starts the next piece as one ends, and relays the
+children's lines to its console: messages tagged [task/group], progress lines either one per
+line or, on a terminal, in place behind a count of the pieces done and running. When every piece
+is finished it writes the report with `runner.finish`, as one process would. A piece that fails
+(non-zero exit, a kill) is named; the others go on, the parent then exits non-zero, and the same
+command resumes that piece from its last checkpoint.
+
+On a GPU each child gets XLA_PYTHON_CLIENT_MEM_FRACTION = F / N (F: the variable's value where it
+is set, else 0.9) and one device, and the children share the card through an MPS control daemon
+(pipe and log folders in a temporary folder under /tmp) where `nvidia-cuda-mps-control` exists,
+starts and serves a JAX client, else as plain processes (time-sliced). Where
+CUDA_MPS_PIPE_DIRECTORY is already set, the children use that daemon.
+
+`workers=auto` is one worker per piece (at most MAX_AUTO) where the runs use one GPU (one visible,
+or devices=1), else 1: CPU runs, several GPUs sharded over with devices=, or several hosts.
+
+Test hook: MMPO_SWEEP_STOP_PIECE=TASK/GROUP=N (or N:kill) gives that piece's child alone
+runner's MMPO_SWEEP_STOP_AFTER_CHUNKS=N (N:kill).
+"""
+
+from __future__ import annotations
+
+import glob
+import importlib.util
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+
+from mmpo_jax import sharding, xla_flags
+from mmpo_jax.config import ConfigError
+
+from experiments import runner
+from experiments.spec import SweepSpec, UsageError
+
+MAX_AUTO = 8
+PIECE_STOP_ENV = "MMPO_SWEEP_STOP_PIECE"
+MEM_FRACTION_ENV = "XLA_PYTHON_CLIENT_MEM_FRACTION"
+CUDA_PLUGINS = ("jax_cuda12_plugin", "jax_cuda13_plugin")
+
+
+# ------------------------------------------------------------------------------------- planning
+
+def pieces(spec: SweepSpec) -> list[tuple[str, str]]:
+    """(task, group name) of every piece, in the order one process runs them."""
+    return [(task, group.name) for task in spec.tasks for group in spec.groups]
+
+
+def part_path(spec: SweepSpec, task: str, group: str) -> str:
+    return os.path.join(spec.out, "parts", f"{task}__{group}.npz")
+
+
+def gpu_count(environ=os.environ) -> int:
+    """GPUs JAX would use, found without starting a JAX backend (which would take GPU memory from
+    the workers): 0 when JAX_PLATFORMS excludes CUDA or no JAX CUDA plugin is installed, else the
+    NVIDIA device nodes, limited by CUDA_VISIBLE_DEVICES."""
+    platforms = environ.get("JAX_PLATFORMS", "").lower()
+    if platforms and not any(p in platforms for p in ("cuda", "gpu")):
+        return 0
+    if not any(importlib.util.find_spec(name) for name in CUDA_PLUGINS):
+        return 0
+    n = len(glob.glob("/dev/nvidia[0-9]*"))
+    visible = environ.get("CUDA_VISIBLE_DEVICES")
+    if visible is not None:
+        n = min(n, len([v for v in visible.split(",") if v.strip() and not v.strip().startswith("-")]))
+    return n
+
+
+def _several_processes(spec: SweepSpec, environ) -> bool:
+    return bool(environ.get(runner.PROCESS_ENV)) or sharding.distributed_requested(spec.distributed, environ)
+
+
+def resolve(spec: SweepSpec, environ=os.environ) -> int:
+    """The number of worker processes for `spec.workers` (1: the sweep runs in this process).
+    UsageError for an explicit N > 1 on several hosts (jax.distributed)."""
+    n_pieces = len(pieces(spec))
+    if spec.workers == "auto":
+        gpus = gpu_count(environ)
+        one_gpu = gpus == 1 or (gpus > 1 and spec.devices == 1)
+        if n_pieces <= 1 or not one_gpu or _several_processes(spec, environ):
+            return 1
+        return min(n_pieces, MAX_AUTO)
+    count = int(spec.workers)
+    if count > 1 and _several_processes(spec, environ):
+        raise UsageError(f"workers={count}: the workers share one host's GPU, but this launch runs on "
+                         f"several processes (distributed={spec.distributed}); use workers=1")
+    return max(1, min(count, n_pieces))
+
+
+# ---------------------------------------------------------------------------------- environment
+
+def child_env(count: int, gpu: bool, mps: dict | None, environ=os.environ) -> dict[str, str]:
+    """The children's environment: unbuffered output, on a GPU the memory share and MPS pipe."""
+    env = dict(environ, PYTHONUNBUFFERED="1")
+    env.pop(PIECE_STOP_ENV, None)
+    if gpu:
+        total = float(environ.get(MEM_FRACTION_ENV) or 0.9)
+        env[MEM_FRACTION_ENV] = f"{total / count:.3f}"
+        env.update(mps or {})
+    return env
+
+
+def _start_mps(gpu: bool, environ) -> tuple[dict | None, str | None, str]:
+    """(MPS environment or None, temporary folder to remove, message)."""
+    if not gpu:
+        return None, None, "plain processes (no GPU)"
+    if environ.get("CUDA_MPS_PIPE_DIRECTORY"):
+        return None, None, f"the MPS daemon of CUDA_MPS_PIPE_DIRECTORY={environ['CUDA_MPS_PIPE_DIRECTORY']}"
+    from experiments.bench.procs import start_mps
+
+    root = tempfile.mkdtemp(prefix="mmpo-mps-")
+    extra, msg = start_mps(root)
+    if extra is None:
+        shutil.rmtree(root, ignore_errors=True)
+        return None, None, msg
+    return extra, root, msg
+
+
+def _stop_mps(extra: dict | None, root: str | None) -> None:
+    if extra:
+        from experiments.bench.procs import stop_mps
+
+        stop_mps(extra)
+    if root:
+        shutil.rmtree(root, ignore_errors=True)
+
+
+def _piece_stop(environ) -> tuple[str, str] | None:
+    """MMPO_SWEEP_STOP_PIECE=TASK/GROUP=N[:kill] -> ("TASK/GROUP", "N[:kill]")."""
+    hook = environ.get(PIECE_STOP_ENV)
+    if not hook:
+        return None
+    tag, _, limit = hook.rpartition("=")
+    return tag, limit
+
+
+# -------------------------------------------------------------------------------------- console
+
+class Console:
+    """The children's lines on this process' console (one lock: lines never interleave)."""
+
+    def __init__(self, progress: runner.Progress, total: int):
+        self.progress, self.total, self.done, self.running = progress, total, 0, 0
+        self.lock = threading.Lock()
+
+    def say(self, text: str) -> None:
+        with self.lock:
+            self.progress.say(text)
+
+    def relay(self, tag: str, line: str, is_err: bool) -> None:
+        line = line.rstrip("\n")
+        with self.lock:
+            if line.startswith(runner.RELAY_MARK):
+                text = line[len(runner.RELAY_MARK):]
+                if self.progress.inplace:
+                    text = f"({self.done}/{self.total} done, {self.running} running) {text}"
+                self.progress.line(text)
+                return
+            text = line if line.startswith("[" + tag.split("/")[0]) else f"[{tag}] {line}"
+            if not is_err:
+                self.progress.say(text)
+                return
+            if self.progress._open:  # end the in-place line before a message on stderr
+                sys.stdout.write("\n")
+                sys.stdout.flush()
+                self.progress._open = False
+            print(text, file=sys.stderr, flush=True)
+
+
+def _pump(pipe, console: Console, tag: str, is_err: bool) -> None:
+    for line in iter(pipe.readline, ""):
+        console.relay(tag, line, is_err)
+    pipe.close()
+
+
+class Worker:
+    """One child process running one piece, and the threads relaying its stdout and stderr."""
+
+    def __init__(self, spec: SweepSpec, task: str, group: str, env: dict, console: Console):
+        self.tag = f"{task}/{group}"
+        cmd = [sys.executable, "-m", "experiments.workers", task, group, *spec.argv]
+        self.proc = subprocess.Popen(cmd, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                                     bufsize=1, start_new_session=True)  # Ctrl-C reaches it through us, once
+        self.threads = [threading.Thread(target=_pump, args=(pipe, console, self.tag, is_err), daemon=True)
+                        for pipe, is_err in ((self.proc.stdout, False), (self.proc.stderr, True))]
+        for t in self.threads:
+            t.start()
+
+    def finished(self) -> bool:
+        if self.proc.poll() is None:
+            return False
+        for t in self.threads:
+            t.join()
+        return True
+
+    def signal(self, signum: int) -> None:
+        if self.proc.poll() is None:
+            self.proc.send_signal(signum)
+
+
+def _why(rc: int) -> str:
+    if rc < 0:
+        try:
+            return f"killed by {signal.Signals(-rc).name}"
+        except ValueError:
+            return f"killed by signal {-rc}"
+    return f"exit status {rc}"
+
+
+# ---------------------------------------------------------------------------------------- parent
+
+def run(spec: SweepSpec, count: int, environ=os.environ) -> int:
+    """Run the sweep's unfinished pieces in up to `count` worker processes, then the report.
+    Returns 0, 130 (interrupted), 2 (a worker refused its input or checkpoint) or 1 (a worker failed)."""
+    progress = runner.Progress(spec.progress)
+    t_start = time.perf_counter()
+    runner.prepare_run_dir(spec)
+    todo = []
+    for task, group in pieces(spec):
+        if os.path.exists(part_path(spec, task, group)):
+            progress.say(f"[{task}/{group}] already finished (parts/{task}__{group}.npz)")
+        else:
+            todo.append((task, group))
+    gpu = gpu_count(environ) > 0
+    count = min(count, len(todo)) or 1
+    mps, root, how = _start_mps(gpu and count > 1, environ) if todo else (None, None, "")
+    env = child_env(count, gpu, mps, environ)
+    if todo:
+        share = f", each with {MEM_FRACTION_ENV}={env[MEM_FRACTION_ENV]}" if gpu else ""
+        progress.say(f"workers: {len(todo)} piece(s) in {count} process(es) at a time{share}; {how}")
+    if spec.tensorboard:
+        progress.say(f"live curves: tensorboard --logdir {os.path.join(spec.out, runner.tensorboard.SUBDIR)}")
+    try:
+        failed, interrupted = _schedule(spec, todo, count, env, Console(progress, len(todo)), environ)
+    finally:
+        _stop_mps(mps, root)
+    if interrupted:
+        progress.say(f"interrupted; rerun the same command to resume from the last checkpoints in {spec.out}")
+        return 130
+    if failed:
+        for tag, rc in failed:
+            print(f"error: piece {tag} failed ({_why(rc)}); rerun the same command to resume it from its "
+                  f"last checkpoint in {spec.out}", file=sys.stderr)
+        return 2 if any(rc == 2 for _, rc in failed) else 1
+    for task in spec.tasks:  # normally written by the task's first piece
+        runner.ensure_random_baseline(spec, task, progress)
+    runner.finish(spec, progress, t_start)
+    return 0
+
+
+def _schedule(spec, todo, count, env, console, environ) -> tuple[list[tuple[str, int]], bool]:
+    """Keep up to `count` workers running until `todo` is done; ([(failed piece, rc)], interrupted).
+    Ctrl-C or SIGTERM: SIGINT to every worker (each stops at its last checkpoint) and no new ones; a
+    second one: SIGKILL."""
+    stop_hook = _piece_stop(environ)
+    pending, running, failed, signals = list(todo), [], [], 0
+    main_thread = threading.current_thread() is threading.main_thread()
+    old = signal.signal(signal.SIGTERM, runner._raise_interrupt) if main_thread else None
+    try:
+        while pending or running:
+            try:
+                while pending and len(running) < count and not signals:
+                    task, group = pending.pop(0)
+                    child = dict(env)
+                    if stop_hook and stop_hook[0] == f"{task}/{group}":
+                        child[runner.STOP_ENV] = stop_hook[1]
+                    running.append(Worker(spec, task, group, child, console))
+                    console.running = len(running)
+                for w in [w for w in running if w.finished()]:
+                    running.remove(w)
+                    console.running = len(running)
+                    if w.proc.returncode == 0:
+                        console.done += 1
+                    elif not signals:
+                        failed.append((w.tag, w.proc.returncode))
+                        console.say(f"[{w.tag}] worker failed ({_why(w.proc.returncode)}); "
+                                    f"the other pieces go on")
+                time.sleep(0.05)
+            except KeyboardInterrupt:
+                signals += 1
+                pending = []
+                for w in running:
+                    w.signal(signal.SIGINT if signals == 1 else signal.SIGKILL)
+    finally:
+        if main_thread:
+            signal.signal(signal.SIGTERM, old)
+    return failed, signals > 0
+
+
+# ----------------------------------------------------------------------------------------- child
+
+def child_main(argv: list[str]) -> int:
+    """`python -m experiments.workers TASK GROUP WORD...`: the piece TASK x GROUP of the sweep the
+    words describe, on one device, with relayed progress lines; no report."""
+    task, group, words = argv[0], argv[1], argv[2:]
+    xla_flags.enable_loop_command_buffers()
+    from experiments import sweep
+
+    try:
+        spec = sweep.parse(words)
+    except ConfigError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    if (task, group) not in pieces(spec):
+        print(f"error: {task}/{group} is not a piece of this sweep; pieces: "
+              + ", ".join(f"{t}/{g}" for t, g in pieces(spec)), file=sys.stderr)
+        return 2
+    spec.progress = "off" if spec.progress == "off" else "relay"
+    spec.devices, spec.workers = 1, 1
+    return runner.run_sweep(spec, only=(task, group))
+
+
+if __name__ == "__main__":
+    sys.exit(child_main(sys.argv[1:]))
