@@ -1,0 +1,186 @@
+"""experiments.workers (workers=N): a sweep's task x group pieces as worker processes give the run
+directory and results of one process; a killed worker's piece resumes; bad values exit 2 creating
+nothing; workers=auto is 1 on CPU and one per piece on one GPU."""
+
+import json
+import os
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from experiments import runner, sweep, workers
+from experiments.files import load_npz
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+# two algorithm groups (two pieces) on the toy task: 4 iterations of 128 steps, a checkpoint every 2
+TINY = ["env=point_mass", "algo=mmpo,ppo", "total_steps=512", "steps_per_iter=128", "num_envs=8",
+        "minibatch_size=32", "epochs=2", "eval_episodes=2", "checkpoint_every=2", "seeds=2",
+        "tensorboard=off", "progress=on"]
+SCORES = ("sampled", "mean_action", "nan", "nan_iteration", "labels", "points", "seeds")
+
+
+# ------------------------------------------------------------------------------------ validation
+
+BAD = [
+    (["workers=0"], "workers='0' is not valid; expected auto or an integer >= 1"),
+    (["workers=x"], "workers='x' is not valid; expected auto or an integer >= 1"),
+    (["workers=-2"], "workers='-2' is not valid"),
+    (["workers=2", "devices=2"], "workers=2 with devices=2: each worker uses one device"),
+    (["workers=2", "distributed=on"], "workers=2 with distributed=on"),
+]
+
+
+@pytest.mark.parametrize("argv,message", BAD, ids=[" ".join(a) for a, _ in BAD])
+def test_bad_workers_exit_2_nothing_on_disk(tmp_path, monkeypatch, capsys, argv, message):
+    monkeypatch.chdir(tmp_path)
+    with pytest.raises(SystemExit) as e:
+        sweep.main(TINY + argv + ["out=run"])
+    assert e.value.code == 2
+    assert message in capsys.readouterr().err
+    assert os.listdir(tmp_path) == []
+
+
+def test_workers_on_several_hosts_exit_2(tmp_path, monkeypatch, capsys):
+    monkeypatch.chdir(tmp_path)
+    monkeypatch.setenv(runner.PROCESS_ENV, "0/2")
+    with pytest.raises(SystemExit) as e:
+        sweep.main(TINY + ["workers=2", "out=run"])
+    assert e.value.code == 2
+    assert "several processes" in capsys.readouterr().err and os.listdir(tmp_path) == []
+
+
+def test_workers_key_is_not_identity():
+    a, b = sweep.parse(TINY + ["workers=1"]), sweep.parse(TINY + ["workers=3"])
+    assert "workers" in sweep.NON_IDENTITY and a.identity() == b.identity()
+    assert sweep.default_name(a) == sweep.default_name(b)
+    assert sweep.parse(TINY).workers == "auto" and b.workers == 3
+
+
+def test_resolve_counts(monkeypatch):
+    spec = sweep.parse(TINY)  # auto, two pieces
+    cpu = {"JAX_PLATFORMS": "cpu"}
+    assert workers.gpu_count(cpu) == 0
+    assert workers.resolve(spec, cpu) == 1
+    assert workers.resolve(sweep.parse(TINY + ["workers=5"]), cpu) == 2  # at most one per piece
+    assert workers.resolve(sweep.parse(TINY + ["workers=1"]), cpu) == 1
+    monkeypatch.setattr(workers, "gpu_count", lambda environ=None: 1)
+    assert workers.resolve(spec, {}) == 2
+    seven = sweep.parse(TINY[:1] + ["algo=mmpo", "eps=0.01,0.02", "minibatch_size=16,32,64,128,256,512,1024,"
+                                    "2048,4096", "total_steps=4096", "steps_per_iter=4096", "num_envs=1"])
+    assert len(workers.pieces(seven)) == 9 and workers.resolve(seven, {}) == workers.MAX_AUTO
+    monkeypatch.setattr(workers, "gpu_count", lambda environ=None: 2)  # several GPUs: sharded, not workers
+    assert workers.resolve(spec, {}) == 1
+    assert workers.resolve(sweep.parse(TINY + ["devices=1"]), {}) == 2
+    assert workers.resolve(spec, {"JAX_COORDINATOR_ADDRESS": "h:1"}) == 1
+
+
+def test_child_env_shares_the_gpu_memory():
+    env = workers.child_env(4, True, {"CUDA_MPS_PIPE_DIRECTORY": "/tmp/p"}, {workers.PIECE_STOP_ENV: "a/b=1"})
+    assert env[workers.MEM_FRACTION_ENV] == "0.225" and env["CUDA_MPS_PIPE_DIRECTORY"] == "/tmp/p"
+    assert workers.PIECE_STOP_ENV not in env
+    assert workers.child_env(2, True, None, {workers.MEM_FRACTION_ENV: "0.5"})[workers.MEM_FRACTION_ENV] == "0.250"
+    assert workers.MEM_FRACTION_ENV not in workers.child_env(2, False, None, {})
+
+
+def test_child_refuses_a_piece_not_in_the_sweep(tmp_path, monkeypatch, capsys):
+    monkeypatch.chdir(tmp_path)
+    assert workers.child_main(["point_mass", "trpo", *TINY, "out=never"]) == 2
+    assert "point_mass/trpo is not a piece of this sweep; pieces: point_mass/mmpo, point_mass/ppo" in \
+        capsys.readouterr().err
+    assert os.listdir(tmp_path) == []
+
+
+# ------------------------------------------------------------------------------------ end to end
+
+@pytest.fixture(scope="module")
+def cli(tmp_path_factory):
+    """`python -m experiments.sweep TINY words` in a shared folder, all runs sharing one JAX
+    compilation cache (the same programs compile once)."""
+    root = tmp_path_factory.mktemp("workers")
+    env = dict(os.environ, PYTHONPATH=ROOT + os.pathsep + os.environ.get("PYTHONPATH", ""), JAX_PLATFORMS="cpu",
+               JAX_COMPILATION_CACHE_DIR=str(root / "jax_cache"), JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS="0",
+               JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES="0")
+    for k in (runner.STOP_ENV, runner.PROCESS_ENV, workers.PIECE_STOP_ENV):
+        env.pop(k, None)
+
+    def run(words, extra_env=None):
+        return subprocess.run([sys.executable, "-m", "experiments.sweep", *TINY, *words], cwd=root,
+                              env={**env, **(extra_env or {})}, capture_output=True, text=True, timeout=600)
+    run.root = root
+    return run
+
+
+@pytest.fixture(scope="module")
+def reference(cli):
+    p = cli(["out=one", "workers=1"])
+    assert p.returncode == 0, p.stdout[-2000:] + p.stderr[-3000:]
+    assert "workers:" not in p.stdout  # one process, as without the key
+    return cli.root / "one"
+
+
+def _same_results(a, b):
+    """Bitwise: each piece is the same program with the same seeds, whichever process runs it."""
+    ma, mb = load_npz(a / "metrics.npz"), load_npz(b / "metrics.npz")
+    assert sorted(ma) == sorted(mb) and "point_mass/ppo/episode_return" in ma
+    for k in ma:
+        np.testing.assert_array_equal(ma[k], mb[k], err_msg=k)
+    ra, rb = (json.load(open(d / "results.json")) for d in (a, b))
+    assert ra["random"] == rb["random"] and ra["tasks"] == rb["tasks"]
+    assert [g["group"] for g in ra["groups"]] == [g["group"] for g in rb["groups"]] == ["mmpo", "ppo"]
+    for ga, gb in zip(ra["groups"], rb["groups"]):
+        assert {k: ga[k] for k in SCORES} == {k: gb[k] for k in SCORES}
+        assert ga["timing"]["env_steps"] == gb["timing"]["env_steps"] > 0
+    for name in ("summary.csv", "normalized.csv"):
+        assert (a / name).read_text() == (b / name).read_text(), name
+    # summary.md differs only in the run directory, the command and the timing table
+    md = [(d / "summary.md").read_text().split("## Timing")[0].splitlines() for d in (a, b)]
+    assert [x for x in md[0] if not x.startswith(("Run directories", "Command"))] == \
+        [x for x in md[1] if not x.startswith(("Run directories", "Command"))]
+
+
+def _files(d):
+    """The run directory's files; under checkpoints/ only <piece>/<iteration> (orbax names and
+    splits its data files as it likes)."""
+    paths = (os.path.relpath(os.path.join(r, f), d) for r, _, fs in os.walk(d) for f in fs)
+    return sorted({"/".join(p.split("/")[:3]) if p.startswith("checkpoints/") else p for p in paths})
+
+
+@pytest.mark.slow
+def test_two_workers_equal_one_process(cli, reference):
+    p = cli(["out=two", "workers=2"])
+    assert p.returncode == 0, p.stdout[-2000:] + p.stderr[-3000:]
+    out = p.stdout
+    assert "workers: 2 piece(s) in 2 process(es) at a time; plain processes (no GPU)" in out
+    for tag in ("point_mass/mmpo", "point_mass/ppo"):  # both workers' lines on the parent's console
+        assert f"[{tag}] 512/512 steps per run (100%)" in out and f"[{tag}] done: 4 iterations" in out
+    assert runner.RELAY_MARK not in out
+    assert out.count("random-action baseline") == 1 and "total wall time" in out
+    two = cli.root / "two"
+    assert _files(two) == _files(reference)
+    _same_results(reference, two)
+
+    # a finished run directory takes another worker count (not part of its identity): only the report
+    p = cli(["out=one", "workers=2"])
+    assert p.returncode == 0, p.stderr[-3000:]
+    assert "[point_mass/ppo] already finished" in p.stdout and "compiled" not in p.stdout
+    _same_results(reference, cli.root / "one")
+
+
+@pytest.mark.slow
+def test_killed_worker_resumes(cli, reference):
+    hook = {workers.PIECE_STOP_ENV: "point_mass/ppo=1:kill"}  # SIGKILL right after its first checkpoint
+    p = cli(["out=killed", "workers=2"], hook)
+    assert p.returncode == 1, p.stdout[-2000:] + p.stderr[-3000:]
+    assert "piece point_mass/ppo failed (killed by SIGKILL); rerun the same command to resume it" in p.stderr
+    assert "[point_mass/mmpo] done: 4 iterations" in p.stdout  # the other piece went on
+    d = cli.root / "killed"
+    assert (d / "parts" / "point_mass__mmpo.npz").exists() and not (d / "parts" / "point_mass__ppo.npz").exists()
+    assert (d / "checkpoints" / "point_mass__ppo" / "2").is_dir() and not (d / "results.json").exists()
+
+    p = cli(["out=killed", "workers=2"])
+    assert p.returncode == 0, p.stdout[-2000:] + p.stderr[-3000:]
+    assert "[point_mass/mmpo] already finished" in p.stdout
+    assert "[point_mass/ppo] resumed from checkpoint at iteration 2/4" in p.stdout
+    _same_results(reference, d)
