@@ -1,24 +1,18 @@
-"""`workers=N|auto`: a sweep's pieces (one task x one algorithm group each: one compiled program)
-run side by side as worker processes on one GPU, into one run directory with one report.
+"""`workers=N|auto`: a sweep's pieces (one task x one algorithm group: one compiled program each)
+side by side as worker processes on one GPU, into one run directory with one report.
 
-The parent plans the pieces not yet finished (no parts/<task>__<group>.npz), starts up to N
-children `python -m experiments.workers TASK GROUP <the sweep's words>` (each runs that piece
-alone through `runner.run_sweep(spec, only=...)`: its checkpoints, its part file, and the task's
-random baseline when the group is the first), starts the next piece as one ends, and relays the
-children's lines to its console: messages tagged [task/group], progress lines either one per
-line or, on a terminal, in place behind a count of the pieces done and running. When every piece
-is finished it writes the report with `runner.finish`, as one process would. A piece that fails
-(non-zero exit, a kill) is named; the others go on, the parent then exits non-zero, and the same
-command resumes that piece from its last checkpoint.
-
-On a GPU each child gets XLA_PYTHON_CLIENT_MEM_FRACTION = F / N (F: the variable's value where it
-is set, else 0.9) and one device, and the children share the card through an MPS control daemon
-(pipe and log folders in a temporary folder under /tmp) where `nvidia-cuda-mps-control` exists,
-starts and serves a JAX client, else as plain processes (time-sliced). Where
-CUDA_MPS_PIPE_DIRECTORY is already set, the children use that daemon.
-
-`workers=auto` is one worker per piece (at most MAX_AUTO) where the runs use one GPU (one visible,
-or devices=1), else 1: CPU runs, several GPUs sharded over with devices=, or several hosts.
+The parent starts up to N children `python -m experiments.workers TASK GROUP <the sweep's words>`
+for the pieces without parts/<task>__<group>.npz (each runs its piece by `runner.run_sweep(spec,
+only=...)`, with the task's random baseline when its group is the first), the next as one ends,
+and relays their lines (tagged [task/group]; progress lines in place on a terminal, after a count
+of pieces done and running). Then `runner.finish` writes the report, as one process would. A
+failed or killed piece is named, the others go on, the parent exits non-zero, and the same
+command resumes it. On a GPU each child gets one device and XLA_PYTHON_CLIENT_MEM_FRACTION = F / N
+(F: that variable where set, else 0.9); they share the card through an MPS control daemon (its
+folders in a temporary folder under /tmp) where `nvidia-cuda-mps-control` starts and serves a JAX
+client (or the daemon of CUDA_MPS_PIPE_DIRECTORY where set), else as plain processes.
+`workers=auto`: one per piece (at most MAX_AUTO) where the runs use one GPU (one visible, or
+devices=1), else 1 (CPU, several GPUs sharded over, several hosts).
 
 Test hook: MMPO_SWEEP_STOP_PIECE=TASK/GROUP=N (or N:kill) gives that piece's child alone
 runner's MMPO_SWEEP_STOP_AFTER_CHUNKS=N (N:kill).
@@ -54,10 +48,6 @@ CUDA_PLUGINS = ("jax_cuda12_plugin", "jax_cuda13_plugin")
 def pieces(spec: SweepSpec) -> list[tuple[str, str]]:
     """(task, group name) of every piece, in the order one process runs them."""
     return [(task, group.name) for task in spec.tasks for group in spec.groups]
-
-
-def part_path(spec: SweepSpec, task: str, group: str) -> str:
-    return os.path.join(spec.out, "parts", f"{task}__{group}.npz")
 
 
 def gpu_count(environ=os.environ) -> int:
@@ -110,10 +100,10 @@ def child_env(count: int, gpu: bool, mps: dict | None, environ=os.environ) -> di
     return env
 
 
-def _start_mps(gpu: bool, environ) -> tuple[dict | None, str | None, str]:
+def _start_mps(gpu: bool, count: int, environ) -> tuple[dict | None, str | None, str]:
     """(MPS environment or None, temporary folder to remove, message)."""
-    if not gpu:
-        return None, None, "plain processes (no GPU)"
+    if not gpu or count < 2:
+        return None, None, "plain processes" + ("" if gpu else " (no GPU)")
     if environ.get("CUDA_MPS_PIPE_DIRECTORY"):
         return None, None, f"the MPS daemon of CUDA_MPS_PIPE_DIRECTORY={environ['CUDA_MPS_PIPE_DIRECTORY']}"
     from experiments.bench.procs import start_mps
@@ -122,26 +112,20 @@ def _start_mps(gpu: bool, environ) -> tuple[dict | None, str | None, str]:
     extra, msg = start_mps(root)
     if extra is None:
         shutil.rmtree(root, ignore_errors=True)
-        return None, None, msg
-    return extra, root, msg
+    return extra, root if extra else None, msg
 
 
 def _stop_mps(extra: dict | None, root: str | None) -> None:
-    if extra:
-        from experiments.bench.procs import stop_mps
+    from experiments.bench.procs import stop_mps
 
-        stop_mps(extra)
-    if root:
-        shutil.rmtree(root, ignore_errors=True)
+    stop_mps(extra)
+    shutil.rmtree(root, ignore_errors=True)
 
 
 def _piece_stop(environ) -> tuple[str, str] | None:
     """MMPO_SWEEP_STOP_PIECE=TASK/GROUP=N[:kill] -> ("TASK/GROUP", "N[:kill]")."""
     hook = environ.get(PIECE_STOP_ENV)
-    if not hook:
-        return None
-    tag, _, limit = hook.rpartition("=")
-    return tag, limit
+    return hook.rpartition("=")[::2] if hook else None
 
 
 # -------------------------------------------------------------------------------------- console
@@ -172,7 +156,6 @@ class Console:
                 return
             if self.progress._open:  # end the in-place line before a message on stderr
                 sys.stdout.write("\n")
-                sys.stdout.flush()
                 self.progress._open = False
             print(text, file=sys.stderr, flush=True)
 
@@ -193,28 +176,18 @@ class Worker:
                                      bufsize=1, start_new_session=True)  # Ctrl-C reaches it through us, once
         self.threads = [threading.Thread(target=_pump, args=(pipe, console, self.tag, is_err), daemon=True)
                         for pipe, is_err in ((self.proc.stdout, False), (self.proc.stderr, True))]
-        for t in self.threads:
-            t.start()
+        [t.start() for t in self.threads]
 
     def finished(self) -> bool:
-        if self.proc.poll() is None:
-            return False
-        for t in self.threads:
-            t.join()
-        return True
-
-    def signal(self, signum: int) -> None:
-        if self.proc.poll() is None:
-            self.proc.send_signal(signum)
+        done = self.proc.poll() is not None
+        [t.join() for t in self.threads if done]
+        return done
 
 
 def _why(rc: int) -> str:
-    if rc < 0:
-        try:
-            return f"killed by {signal.Signals(-rc).name}"
-        except ValueError:
-            return f"killed by signal {-rc}"
-    return f"exit status {rc}"
+    if rc >= 0:
+        return f"exit status {rc}"
+    return f"killed by {signal.Signals(-rc).name if -rc in signal.valid_signals() else f'signal {-rc}'}"
 
 
 # ---------------------------------------------------------------------------------------- parent
@@ -227,13 +200,13 @@ def run(spec: SweepSpec, count: int, environ=os.environ) -> int:
     runner.prepare_run_dir(spec)
     todo = []
     for task, group in pieces(spec):
-        if os.path.exists(part_path(spec, task, group)):
+        if os.path.exists(os.path.join(spec.out, "parts", f"{task}__{group}.npz")):
             progress.say(f"[{task}/{group}] already finished (parts/{task}__{group}.npz)")
         else:
             todo.append((task, group))
     gpu = gpu_count(environ) > 0
     count = min(count, len(todo)) or 1
-    mps, root, how = _start_mps(gpu and count > 1, environ) if todo else (None, None, "")
+    mps, root, how = _start_mps(gpu, count, environ) if todo else (None, None, "")
     env = child_env(count, gpu, mps, environ)
     if todo:
         share = f", each with {MEM_FRACTION_ENV}={env[MEM_FRACTION_ENV]}" if gpu else ""
@@ -243,14 +216,15 @@ def run(spec: SweepSpec, count: int, environ=os.environ) -> int:
     try:
         failed, interrupted = _schedule(spec, todo, count, env, Console(progress, len(todo)), environ)
     finally:
-        _stop_mps(mps, root)
+        if mps:
+            _stop_mps(mps, root)
+    for tag, rc in failed:
+        print(f"error: piece {tag} failed ({_why(rc)}); rerun the same command to resume it from its "
+              f"last checkpoint in {spec.out}", file=sys.stderr)
     if interrupted:
         progress.say(f"interrupted; rerun the same command to resume from the last checkpoints in {spec.out}")
         return 130
     if failed:
-        for tag, rc in failed:
-            print(f"error: piece {tag} failed ({_why(rc)}); rerun the same command to resume it from its "
-                  f"last checkpoint in {spec.out}", file=sys.stderr)
         return 2 if any(rc == 2 for _, rc in failed) else 1
     for task in spec.tasks:  # normally written by the task's first piece
         runner.ensure_random_baseline(spec, task, progress)
@@ -289,8 +263,8 @@ def _schedule(spec, todo, count, env, console, environ) -> tuple[list[tuple[str,
             except KeyboardInterrupt:
                 signals += 1
                 pending = []
-                for w in running:
-                    w.signal(signal.SIGINT if signals == 1 else signal.SIGKILL)
+                for w in [w for w in running if w.proc.poll() is None]:
+                    w.proc.send_signal(signal.SIGINT if signals == 1 else signal.SIGKILL)
     finally:
         if main_thread:
             signal.signal(signal.SIGTERM, old)

@@ -67,9 +67,10 @@ def test_resolve_counts(monkeypatch):
     assert workers.resolve(sweep.parse(TINY + ["workers=1"]), cpu) == 1
     monkeypatch.setattr(workers, "gpu_count", lambda environ=None: 1)
     assert workers.resolve(spec, {}) == 2
-    seven = sweep.parse(TINY[:1] + ["algo=mmpo", "eps=0.01,0.02", "minibatch_size=16,32,64,128,256,512,1024,"
-                                    "2048,4096", "total_steps=4096", "steps_per_iter=4096", "num_envs=1"])
-    assert len(workers.pieces(seven)) == 9 and workers.resolve(seven, {}) == workers.MAX_AUTO
+    sizes = ",".join(str(2 ** k) for k in range(4, 13))  # nine minibatch sizes: nine groups
+    nine = sweep.parse(["env=point_mass", f"minibatch_size={sizes}", "total_steps=4096", "steps_per_iter=4096",
+                        "num_envs=1"])
+    assert len(workers.pieces(nine)) == 9 and workers.resolve(nine, {}) == workers.MAX_AUTO
     monkeypatch.setattr(workers, "gpu_count", lambda environ=None: 2)  # several GPUs: sharded, not workers
     assert workers.resolve(spec, {}) == 1
     assert workers.resolve(sweep.parse(TINY + ["devices=1"]), {}) == 2
@@ -90,6 +91,46 @@ def test_child_refuses_a_piece_not_in_the_sweep(tmp_path, monkeypatch, capsys):
     assert "point_mass/trpo is not a piece of this sweep; pieces: point_mass/mmpo, point_mass/ppo" in \
         capsys.readouterr().err
     assert os.listdir(tmp_path) == []
+
+
+def test_interrupt_reaches_every_worker_and_starts_no_more(monkeypatch, capsys):
+    """SIGTERM (or Ctrl-C) in the parent: SIGINT to each running worker, no new piece, interrupted."""
+    import signal
+    import threading
+    import time
+
+    started = []
+
+    class Sleeper:  # a worker that waits until interrupted, then exits as a sweep does (130)
+        def __init__(self, spec, task, group, env, console):
+            self.tag = f"{task}/{group}"
+            code = "import time\ntry:\n    time.sleep(120)\nexcept KeyboardInterrupt:\n    raise SystemExit(130)"
+            self.proc = subprocess.Popen([sys.executable, "-c", code])
+            started.append(self)
+
+        def finished(self):
+            return self.proc.poll() is not None
+
+    def interrupt():
+        t0 = time.perf_counter()
+        while len(started) < 2 and time.perf_counter() - t0 < 60:
+            time.sleep(0.05)
+        time.sleep(1.0)  # the sleepers are inside time.sleep
+        os.kill(os.getpid(), signal.SIGTERM)
+
+    monkeypatch.setattr(workers, "Worker", Sleeper)
+    spec = sweep.parse([w for w in TINY if not w.startswith("algo=")] + ["algo=mmpo,ppo,trpo", "out=x"])
+    todo = workers.pieces(spec)
+    assert len(todo) == 3
+    timer = threading.Thread(target=interrupt, daemon=True)
+    timer.start()
+    t0 = time.perf_counter()
+    console = workers.Console(runner.Progress("off"), len(todo))
+    failed, interrupted = workers._schedule(spec, todo, 2, {}, console, {})
+    timer.join()
+    assert interrupted and failed == [] and time.perf_counter() - t0 < 60
+    assert [w.tag for w in started] == ["point_mass/mmpo", "point_mass/ppo"]  # the third never started
+    assert [w.proc.returncode for w in started] == [130, 130]
 
 
 # ------------------------------------------------------------------------------------ end to end
@@ -126,7 +167,7 @@ def _same_results(a, b):
     assert sorted(ma) == sorted(mb) and "point_mass/ppo/episode_return" in ma
     for k in ma:
         np.testing.assert_array_equal(ma[k], mb[k], err_msg=k)
-    ra, rb = (json.load(open(d / "results.json")) for d in (a, b))
+    ra, rb = (json.loads((d / "results.json").read_text()) for d in (a, b))
     assert ra["random"] == rb["random"] and ra["tasks"] == rb["tasks"]
     assert [g["group"] for g in ra["groups"]] == [g["group"] for g in rb["groups"]] == ["mmpo", "ppo"]
     for ga, gb in zip(ra["groups"], rb["groups"]):
