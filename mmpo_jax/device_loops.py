@@ -11,24 +11,19 @@ still hold async copies).
 `opaque(zero, tree)` returns the same bits through an XOR with `zero`, an int32 that is 0 at run time
 but unknown to the compiler (`runtime_zero`), so the slice or its update is fused with a (no-op)
 computation and is no longer a copy. Results are bit-identical (`tests/test_device_loops.py`).
-`MMPO_JAX_OPAQUE_COPIES=0` (read when a function is traced) turns it off, for a same-run peer.
+`on_device(zero, body)` applies it to a scan body's per-step input and output. The training loop
+(`mmpo_jax.train`) is the one user: it scans the library's pure step functions through `on_device`;
+`make_trainer(..., opaque_copies=False)` leaves them as they are (zero=None).
 """
 
 from __future__ import annotations
 
-import os
-from typing import Any
+from typing import Any, Callable
 
 import jax
 import jax.numpy as jnp
 
-OPT_OUT = "MMPO_JAX_OPAQUE_COPIES"
 _UNSIGNED = {1: jnp.uint8, 2: jnp.uint16, 4: jnp.uint32, 8: jnp.uint64}
-
-
-def enabled(environ=os.environ) -> bool:
-    """Whether `opaque` rewrites its leaves (the default); environ[OPT_OUT] == "0" turns it off."""
-    return environ.get(OPT_OUT, "1") != "0"
 
 
 def runtime_zero(x: jax.Array) -> jax.Array:
@@ -49,8 +44,22 @@ def _through(zero: jax.Array, x: Any) -> Any:
 
 
 def opaque(zero: jax.Array | None, tree: Any) -> Any:
-    """`tree` unchanged in value; with `zero` given and `enabled()`, every array leaf goes through an
-    XOR with it (see the module docstring). zero: int32 scalar from `runtime_zero`, or None (no-op)."""
-    if zero is None or not enabled():
+    """`tree` unchanged in value; with `zero` given, every array leaf goes through an XOR with it
+    (see the module docstring). zero: int32 scalar from `runtime_zero`, or None (no-op)."""
+    if zero is None:
         return tree
     return jax.tree.map(lambda x: _through(zero, x), tree)
+
+
+def on_device(zero: jax.Array | None, body: Callable, inputs: bool = True) -> Callable:
+    """The scan body `body(carry, x) -> (carry, y)` with y, and x where `inputs`, passed through
+    `opaque(zero, .)`: the same values, and the scan's per-step slice of xs (inputs) and stacking of
+    ys are fused with a computation instead of being copies. zero=None: `body` itself."""
+    if zero is None:
+        return body
+
+    def wrapped(carry: Any, x: Any) -> tuple[Any, Any]:
+        carry, y = body(carry, opaque(zero, x) if inputs else x)
+        return carry, opaque(zero, y)
+
+    return wrapped

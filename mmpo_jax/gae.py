@@ -7,14 +7,11 @@ the state an auto-reset put in its place).
 
 from __future__ import annotations
 
-import functools
 from typing import NamedTuple
 
 import chex
 import jax
 import jax.numpy as jnp
-
-from mmpo_jax import device_loops
 
 
 class GAEOutput(NamedTuple):
@@ -22,17 +19,34 @@ class GAEOutput(NamedTuple):
     returns: chex.Array  # [T, N] = advantages + values (the value-regression target R_t)
 
 
-def _gae_step(carry, xs, zero=None):
-    """One reverse step: A_t = delta_t + gamma lam (1 - done_t) A_{t+1} (stacked through
-    `device_loops.opaque(zero, .)`: the same value)."""
+def gae_step(carry, xs):
+    """One step of the reverse scan: A_t = delta_t + gamma lam (1 - done_t) A_{t+1}.
+
+    carry: (A_{t+1} [N], gamma * lam); xs: (delta_t [N], done_t [N]) -> (carry, A_t [N])."""
     gamma_lam = carry[1]
     delta, done = xs
     adv = delta + gamma_lam * (1.0 - done) * carry[0]
-    return (adv, gamma_lam), device_loops.opaque(zero, adv)
+    return (adv, gamma_lam), adv
+
+
+def gae_inputs(rewards, values, next_values, terminations, truncations, gamma, lam):
+    """The reverse scan's initial carry and inputs: ((0 [N], gamma lam), (delta [T, N], done [T, N]))
+    with ``delta_t = r_t + gamma (1 - term_t) V(s_{t+1}) - V(s_t)`` and ``done_t = term_t or trunc_t``;
+    shapes and dtypes as `generalized_advantage_estimation`."""
+    chex.assert_rank(rewards, 2)
+    chex.assert_equal_shape([rewards, values, next_values, terminations, truncations])
+    dtype = jnp.result_type(rewards, values, next_values, float)
+    term = jnp.asarray(terminations).astype(dtype)
+    done = jnp.logical_or(jnp.asarray(terminations).astype(bool),
+                          jnp.asarray(truncations).astype(bool)).astype(dtype)
+    gamma = jnp.asarray(gamma, dtype)
+    deltas = rewards + gamma * (1.0 - term) * next_values - values
+    init = (jnp.zeros(rewards.shape[1:], dtype), gamma * jnp.asarray(lam, dtype))
+    return init, (deltas.astype(dtype), done)
 
 
 def generalized_advantage_estimation(rewards, values, next_values, terminations, truncations,
-                                     gamma, lam, zero=None) -> chex.Array:
+                                     gamma, lam) -> chex.Array:
     """GAE advantages, [T, N] -> [T, N].
 
     ``delta_t = r_t + gamma (1 - term_t) V(s_{t+1}) - V(s_t)`` and
@@ -45,20 +59,12 @@ def generalized_advantage_estimation(rewards, values, next_values, terminations,
         rewards, values, next_values: float [T, N].
         terminations, truncations: bool or {0, 1} float [T, N].
         gamma, lam: scalars (may be traced).
-        zero: optional `device_loops.runtime_zero(...)` (same result; the scan can stay on the GPU).
     Returns:
-        advantages [T, N] (float dtype of ``rewards``).
+        advantages [T, N] (float dtype of ``rewards``): a reverse `lax.scan` of `gae_step` over
+        `gae_inputs`.
     """
-    chex.assert_rank(rewards, 2)
-    chex.assert_equal_shape([rewards, values, next_values, terminations, truncations])
-    dtype = jnp.result_type(rewards, values, next_values, float)
-    term = jnp.asarray(terminations).astype(dtype)
-    done = jnp.logical_or(jnp.asarray(terminations).astype(bool),
-                          jnp.asarray(truncations).astype(bool)).astype(dtype)
-    gamma = jnp.asarray(gamma, dtype)
-    deltas = rewards + gamma * (1.0 - term) * next_values - values
-    init = (jnp.zeros(rewards.shape[1:], dtype), gamma * jnp.asarray(lam, dtype))
-    _, adv = jax.lax.scan(functools.partial(_gae_step, zero=zero), init, (deltas.astype(dtype), done), reverse=True)
+    init, xs = gae_inputs(rewards, values, next_values, terminations, truncations, gamma, lam)
+    _, adv = jax.lax.scan(gae_step, init, xs, reverse=True)
     return adv
 
 

@@ -15,7 +15,6 @@ import flax.struct
 import jax
 import jax.numpy as jnp
 
-from mmpo_jax import device_loops
 from mmpo_jax import normalization as norm
 from mmpo_jax.envs import batched_step
 from mmpo_jax.networks import Networks, PolicyParams, gaussian_log_prob, gaussian_sample
@@ -63,19 +62,15 @@ def env_action(action: jax.Array, clip_actions: bool) -> jax.Array:
     return jnp.clip(action, -1.0, 1.0) if clip_actions else action
 
 
-def collect(env, nets: Networks, policy: PolicyParams, collector: Collector, key: jax.Array,
-            gamma: jax.Array, length: int, normalize_obs: bool = True,
-            scale_reward: bool = True, clip_actions: bool = True,
-            zero: jax.Array | None = None, obs_clip: float = 10.0) -> tuple[Collector, Transition]:
-    """Run `length` steps of the N environments under `policy`; returns Transition [length, N].
+def make_step(env, nets: Networks, policy: PolicyParams, gamma: jax.Array, normalize_obs: bool = True,
+              scale_reward: bool = True, clip_actions: bool = True, obs_clip: float = 10.0):
+    """The rollout's scan body `step(collector, key) -> (collector, Transition [N])`: one step of the N
+    environments under `policy` (`collect` scans it; the training loop scans it itself).
 
     clip_actions: the env gets clip(a, -1, 1) (StaticConfig.action_bounds "clip"), else the raw
     sample ("simulator": the simulator clamps the controls, the control cost sees the raw action).
     obs_clip: the bound of normalised observations (StaticConfig.obs_clip: 10, or 5 with data="ppo1").
-    zero: `device_loops.runtime_zero(...)`; each step's Transition then passes through
-    `device_loops.opaque` before the scan stacks it (same values; the loop can stay on the GPU).
     """
-
     env_step = batched_step(env)  # one flat batch of environments under the caller's vmaps
 
     def step(c: Collector, k: jax.Array) -> tuple[Collector, Transition]:
@@ -97,6 +92,18 @@ def collect(env, nets: Networks, policy: PolicyParams, collector: Collector, key
                         episode_return=jnp.where(done, ep_return, 0.0), episode_done=done)
         new = Collector(env=env_state, obs_rms=obs_rms, reward_scaler=scaler,
                         ep_return=jnp.where(done, 0.0, ep_return))
-        return new, device_loops.opaque(zero, tr)
+        return new, tr
 
+    return step
+
+
+def collect(env, nets: Networks, policy: PolicyParams, collector: Collector, key: jax.Array,
+            gamma: jax.Array, length: int, normalize_obs: bool = True,
+            scale_reward: bool = True, clip_actions: bool = True,
+            obs_clip: float = 10.0) -> tuple[Collector, Transition]:
+    """Run `length` steps of the N environments under `policy`; returns Transition [length, N].
+
+    A `lax.scan` of `make_step(...)` over `jax.random.split(key, length)` (one key per step).
+    """
+    step = make_step(env, nets, policy, gamma, normalize_obs, scale_reward, clip_actions, obs_clip)
     return jax.lax.scan(step, collector, jax.random.split(key, length))

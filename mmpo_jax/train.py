@@ -8,6 +8,11 @@ and returns pure functions of traced `Hyperparams` and keys, so
     run(state, hparams, num_iterations) -> (TrainState, metrics)   # num_iterations: static int
     train(hparams, key) = run(init(hparams, key), hparams, static.num_iterations)
 
+The loops of an iteration are scanned here, from the library's pure step functions
+(`rollout.make_step`, `gae.gae_step`, the algorithm's `Learner`), each body through
+`device_loops.on_device` (bit-identical values; it keeps the loops on the GPU, see `device_loops`);
+`make_trainer(..., opaque_copies=False)` scans the bare bodies.
+
 Running in chunks (`run` twice with n and m iterations) gives exactly the state and metrics of one
 run of n + m iterations: every key lives in the state. Metrics are a dict of float32 arrays
 [num_iterations] (SPEC section 9): env_steps, episode_return (mean raw return of the episodes that
@@ -25,11 +30,10 @@ import flax.struct
 import jax
 import jax.numpy as jnp
 
-from mmpo_jax import device_loops, divergences, envs, rollout
+from mmpo_jax import device_loops, divergences, envs, gae, rollout
 from mmpo_jax.algorithms import base
 from mmpo_jax.algorithms.registry import get_algorithm
 from mmpo_jax.config import Hyperparams, StaticConfig, validate_static
-from mmpo_jax.gae import generalized_advantage_estimation
 from mmpo_jax.networks import Networks, make_networks
 
 
@@ -54,6 +58,7 @@ class Trainer(NamedTuple):
     run: Callable
     iteration: Callable
     collect: Callable  # (state, hparams, key) -> (collector, traj, Batch): an iteration's first half
+    update: Callable   # (state, batch, hparams, key) -> (AlgoState, info): its second half
 
 
 def _flat(x: jax.Array) -> jax.Array:
@@ -64,16 +69,35 @@ def _flat(x: jax.Array) -> jax.Array:
 def make_batch(nets: Networks, algo: base.AlgoState, traj: rollout.Transition, hp: Hyperparams,
                zero: jax.Array | None = None) -> base.Batch:
     """GAE advantages (termination and truncation apart) and pi_old's parameters, flattened to [T].
-    zero: `device_loops.runtime_zero(...)` for the GAE scan (same values)."""
+    zero: `device_loops.runtime_zero(...)`: the GAE scan's body goes through `device_loops.on_device`
+    (same values); None: `gae.generalized_advantage_estimation` itself."""
     values = nets.value(algo.value, traj.obs)
     next_values = nets.value(algo.value, traj.next_obs)
-    adv = generalized_advantage_estimation(traj.scaled_reward, values, next_values, traj.terminated,
-                                           traj.truncated, hp.gamma, hp.lam, zero)
+    init, xs = gae.gae_inputs(traj.scaled_reward, values, next_values, traj.terminated, traj.truncated,
+                              hp.gamma, hp.lam)
+    _, adv = jax.lax.scan(device_loops.on_device(zero, gae.gae_step, inputs=False), init, xs, reverse=True)
     obs = _flat(traj.obs)
     mean_old, log_std_old = nets.policy(algo.policy, obs)
     return base.Batch(obs=obs, action=_flat(traj.action), log_prob_old=_flat(traj.log_prob),
                       advantage=_flat(adv), returns=_flat(adv + values), value_old=_flat(values),
                       mean_old=mean_old, log_std_old=log_std_old)
+
+
+def learn(learner: base.Learner, state: base.AlgoState, batch: base.Batch, hp: Hyperparams, key: jax.Array,
+          progress: jax.Array, zero: jax.Array | None = None) -> tuple[base.AlgoState, dict]:
+    """`base.learn` with its two loops' bodies through `device_loops.on_device(zero, .)`: each
+    minibatch and each step's info, and each epoch's stacked info (same values as `base.learn`)."""
+    carry, data, ctx = learner.prepare(state, batch, hp, progress)
+    step = device_loops.on_device(zero, lambda c, mb: learner.minibatch(c, mb, ctx))
+    n_mb = base.num_minibatches(data, learner.minibatch_size)
+
+    def epoch(c, k):
+        mbs = base.epoch_minibatches(k, data, learner.minibatch_size)
+        return jax.lax.scan(step, c, mbs, unroll=min(learner.unroll, n_mb))
+
+    carry, info = jax.lax.scan(device_loops.on_device(zero, epoch, inputs=False), carry,
+                               jax.random.split(key, learner.epochs))
+    return learner.finish(carry, batch, hp, ctx, info)
 
 
 def _episode_stats(traj: rollout.Transition) -> tuple[jax.Array, jax.Array]:
@@ -93,8 +117,12 @@ def _freeze_if_diverged(diverged: jax.Array, last_finite: base.AlgoState, new: b
     return jax.tree.map(lambda old, x: jnp.where(diverged, old, x), last_finite, new)
 
 
-def make_trainer(static: StaticConfig, env=None, algorithm: base.Algorithm | None = None) -> Trainer:
-    """Pure init/run functions for one run of `static` (vmap them over seeds and Hyperparams)."""
+def make_trainer(static: StaticConfig, env=None, algorithm: base.Algorithm | None = None,
+                 opaque_copies: bool = True) -> Trainer:
+    """Pure init/run functions for one run of `static` (vmap them over seeds and Hyperparams).
+
+    opaque_copies: scan the loop bodies through `device_loops.on_device` (the default; the same
+    values, the loops stay on a GPU); False scans them bare."""
     validate_static(static)
     env = env if env is not None else envs.for_static(static)
     nets = make_networks(env.observation_size, env.action_size, static.hidden, static.activation, static.mean_output)
@@ -107,19 +135,27 @@ def make_trainer(static: StaticConfig, env=None, algorithm: base.Algorithm | Non
                           collector=rollout.init_collector(env, k_env, static.num_envs),
                           key=k_run, iteration=jnp.zeros((), jnp.int32), nan=jnp.zeros((), bool))
 
+    def zero(x: jax.Array) -> jax.Array | None:
+        return device_loops.runtime_zero(x) if opaque_copies else None
+
     def collect(state: TrainState, hp: Hyperparams, key: jax.Array):
         """The first half of an iteration: T steps with pi_old, GAE -> (collector, traj, Batch [T])."""
-        zero = device_loops.runtime_zero(state.iteration)
-        collector, traj = rollout.collect(env, nets, state.algo.policy, state.collector, key, hp.gamma,
-                                          static.rollout_length, static.normalize_obs, static.reward_scaling,
-                                          static.clip_actions, zero, static.obs_clip)
-        return collector, traj, make_batch(nets, state.algo, traj, hp, zero)
+        z = zero(state.iteration)
+        step = rollout.make_step(env, nets, state.algo.policy, hp.gamma, static.normalize_obs,
+                                 static.reward_scaling, static.clip_actions, static.obs_clip)
+        collector, traj = jax.lax.scan(device_loops.on_device(z, step, inputs=False), state.collector,
+                                       jax.random.split(key, static.rollout_length))
+        return collector, traj, make_batch(nets, state.algo, traj, hp, z)
+
+    def update(state: TrainState, batch: base.Batch, hp: Hyperparams, key: jax.Array):
+        """The second half: the algorithm's update at this iteration's training progress."""
+        progress = state.iteration.astype(jnp.float32) / n_iter
+        return learn(algorithm.learner, state.algo, batch, hp, key, progress, zero(progress))
 
     def iteration(state: TrainState, hp: Hyperparams) -> tuple[TrainState, dict]:
         key, k_roll, k_upd = jax.random.split(state.key, 3)
         collector, traj, batch = collect(state, hp, k_roll)
-        progress = state.iteration.astype(jnp.float32) / n_iter
-        algo, info = algorithm.update(state.algo, batch, hp, k_upd, progress)
+        algo, info = update(state, batch, hp, k_upd)
 
         mean_new, log_std_new = nets.policy(algo.policy, batch.obs)
         kl = jnp.mean(divergences.gaussian_kl(mean_new, log_std_new, batch.mean_old, batch.log_std_old))
@@ -134,7 +170,7 @@ def make_trainer(static: StaticConfig, env=None, algorithm: base.Algorithm | Non
                    "kl_old_new": kl_old_new,
                    "entropy_change": entropy - divergences.gaussian_entropy(batch.log_std_old),
                    "nan": nan.astype(jnp.float32), **info}
-        metrics = device_loops.opaque(device_loops.runtime_zero(state.iteration),
+        metrics = device_loops.opaque(zero(state.iteration),
                                       {k: jnp.asarray(v, jnp.float32) for k, v in metrics.items()})
         new = TrainState(algo=algo, collector=collector, key=key, iteration=state.iteration + 1, nan=nan)
         return new, metrics
@@ -142,12 +178,13 @@ def make_trainer(static: StaticConfig, env=None, algorithm: base.Algorithm | Non
     def run(state: TrainState, hp: Hyperparams, num_iterations: int) -> tuple[TrainState, dict]:
         return jax.lax.scan(lambda s, _: iteration(s, hp), state, None, length=num_iterations)
 
-    return Trainer(static, env, nets, algorithm, init, run, iteration, collect)
+    return Trainer(static, env, nets, algorithm, init, run, iteration, collect, update)
 
 
-def make_train(static: StaticConfig, env=None, algorithm: base.Algorithm | None = None) -> Callable:
+def make_train(static: StaticConfig, env=None, algorithm: base.Algorithm | None = None,
+               opaque_copies: bool = True) -> Callable:
     """train(hparams, key) -> (TrainState, metrics [static.num_iterations]); pure, jit/vmap-able."""
-    t = make_trainer(static, env, algorithm)
+    t = make_trainer(static, env, algorithm, opaque_copies)
 
     def train(hp: Hyperparams, key: jax.Array):
         return t.run(t.init(hp, key), hp, static.num_iterations)

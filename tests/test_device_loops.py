@@ -34,19 +34,30 @@ def test_runtime_zero_is_zero_and_traced():
     assert "xor" in jaxpr and "lt" in jaxpr
 
 
+def test_on_device_wraps_a_scan_body_without_changing_it():
+    body = lambda c, x: (c + x, 2.0 * x)  # noqa: E731
+    xs, z = jnp.arange(5.0), device_loops.runtime_zero(jnp.int32(3))
+    ref = jax.lax.scan(body, 0.0, xs)
+    for inputs, xors in ((True, 2), (False, 1)):
+        wrapped = device_loops.on_device(z, body, inputs)
+        got = jax.lax.scan(wrapped, 0.0, xs)
+        for a, b in zip(jax.tree.leaves(got), jax.tree.leaves(ref)):
+            np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+        assert str(jax.make_jaxpr(lambda x: jax.lax.scan(wrapped, 0.0, x))(xs)).count("xor") == xors
+    assert device_loops.on_device(None, body) is body
+
+
 @pytest.mark.parametrize("algo", ["mmpo", "ppo", "trpo"])
-def test_training_is_bit_identical_with_and_without(algo, monkeypatch):
-    """Each algorithm's minibatch loops, the rollout and the iteration metrics go through `opaque`;
-    switching it off (MMPO_JAX_OPAQUE_COPIES=0, read at trace time) gives the same bits."""
+def test_training_is_bit_identical_with_and_without(algo):
+    """Each algorithm's minibatch loops, the rollout, GAE and the iteration metrics go through
+    `opaque`; switching it off (`make_train(..., opaque_copies=False)`) gives the same bits."""
     hp = config.default_hparams(algo).as_arrays()
     key = jax.random.PRNGKey(5)
     static = toy_static(algo, total_steps=2 * 256)
     jaxpr_on = str(jax.make_jaxpr(make_train(static))(hp, key))
     state_on, on = jax.jit(make_train(static))(hp, key)
-    monkeypatch.setenv(device_loops.OPT_OUT, "0")
-    assert not device_loops.enabled()
-    jaxpr_off = str(jax.make_jaxpr(make_train(static))(hp, key))
-    state_off, off = jax.jit(make_train(static))(hp, key)
+    jaxpr_off = str(jax.make_jaxpr(make_train(static, opaque_copies=False))(hp, key))
+    state_off, off = jax.jit(make_train(static, opaque_copies=False))(hp, key)
     assert jaxpr_on.count("xor") > jaxpr_off.count("xor")  # the switch changes the traced program
     for k in on:
         np.testing.assert_array_equal(np.asarray(on[k]), np.asarray(off[k]), err_msg=k)

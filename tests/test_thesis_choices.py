@@ -199,7 +199,7 @@ def test_ppo1_rollout_clips_observations_at_5_and_keeps_raw_rewards():
     # a tight running variance makes normalised observations large, so the clip bound shows
     col = col.replace(obs_rms=col.obs_rms.replace(var=jnp.full_like(col.obs_rms.var, 1e-6), count=jnp.float32(1e9)))
     run = lambda clip, scale: rollout.collect(env, nets, policy, col, jax.random.PRNGKey(16), 0.99, 6,  # noqa: E731
-                                              True, scale, True, None, clip)[1]
+                                              True, scale, True, clip)[1]
     t5, t10 = run(5.0, False), run(10.0, True)
     assert float(jnp.max(jnp.abs(t5.obs))) == pytest.approx(5.0)
     assert float(jnp.max(jnp.abs(t10.obs))) == pytest.approx(10.0)

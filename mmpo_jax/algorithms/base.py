@@ -1,10 +1,13 @@
 """What every algorithm shares: the update batch, the state layout, Adam with a traced learning rate,
 and the epochs x minibatches loop.
 
-Every algorithm module exposes `make(static, nets) -> Algorithm(init, update)`:
+Every algorithm module exposes `make(static, nets) -> Algorithm(init, learner)`:
   init(key, hparams) -> AlgoState
   update(state, batch, hparams, key, progress) -> (AlgoState, info: dict[str, scalar])
 `progress` is the fraction of training done before this iteration (for PPO's linear annealing).
+`update` is `learn(learner, ...)`: the algorithm's `Learner` parts (before the loop, one minibatch
+step, after the loop) around the shared epochs x minibatches loop `minibatch_epochs`; the training
+loop runs the same parts in its own copy of that loop (`mmpo_jax.train`).
 Batch arrays are flat [B] = [T] (time and environments merged).
 """
 
@@ -17,7 +20,6 @@ import jax
 import jax.numpy as jnp
 import optax
 
-from mmpo_jax import device_loops
 from mmpo_jax.networks import PolicyParams
 
 # baselines' Adam epsilon (ppo2, trpo_mpi's value Adam); optax's default is 1e-8.
@@ -47,9 +49,29 @@ class AlgoState:
     extra: Any    # algorithm-specific traced scalars (e.g. PPO-KL's adaptive beta)
 
 
+class Learner(NamedTuple):
+    """An update as three pure parts around one epochs x minibatches loop over `data`:
+
+      prepare(state, batch, hp, progress) -> (carry, data, ctx)  before the loop; data: pytree [B, ...]
+      minibatch(carry, mb, ctx) -> (carry, info)                  one step on K = minibatch_size rows
+      finish(carry, batch, hp, ctx, info) -> (state, info)        info stacked [epochs, B // K]
+    """
+
+    prepare: Callable
+    minibatch: Callable
+    finish: Callable
+    minibatch_size: int
+    epochs: int
+    unroll: int = 1  # minibatch steps per scan iteration (StaticConfig.learner_unroll)
+
+
 class Algorithm(NamedTuple):
     init: Callable
-    update: Callable
+    learner: Learner
+
+    def update(self, state: AlgoState, batch: Batch, hp, key: jax.Array, progress: jax.Array):
+        """(AlgoState, info): one iteration's update, `learn(self.learner, ...)`."""
+        return learn(self.learner, state, batch, hp, key, progress)
 
 
 def adam() -> optax.GradientTransformation:
@@ -99,56 +121,77 @@ def minibatch_advantages(adv: jax.Array, static) -> jax.Array:
     return adv if static.batch_advantage_norm else normalize_advantages(adv)
 
 
-def minibatch_epochs(body: Callable, carry: Any, data: Any, minibatch_size: int, epochs: int,
-                     key: jax.Array, unroll: int = 1, zero: jax.Array | None = None) -> tuple[Any, Any]:
-    """Scan `body(carry, minibatch) -> (carry, info)` over `epochs` shuffled passes of K-sized minibatches.
+def num_minibatches(data: Any, minibatch_size: int) -> int:
+    """B // K for a pytree of arrays with a shared leading axis [B]."""
+    return jax.tree.leaves(data)[0].shape[0] // minibatch_size
 
-    data: a pytree of arrays with a shared leading axis [B]; each epoch gathers it once in a fresh
-    random order and the scan slices K consecutive rows per step (one gather per epoch rather than
-    per minibatch: fewer kernels per step on a GPU, the same minibatches in the same order).
-    unroll: minibatch steps per scan iteration (`StaticConfig.learner_unroll`; same arithmetic).
-    zero: `device_loops.runtime_zero(...)`; each minibatch and each step's info then pass through
-    `device_loops.opaque` (same values; the loops can stay on the GPU).
-    Returns the final carry and info stacked to [epochs, B // K].
-    """
+
+def epoch_minibatches(key: jax.Array, data: Any, minibatch_size: int) -> Any:
+    """One epoch's minibatches: `data` [B, ...] gathered once in a random order (`key`) and cut into
+    [B // K, K, ...] (one gather per epoch rather than per minibatch: fewer kernels per step on a
+    GPU, the same minibatches in the same order)."""
     batch_size = jax.tree.leaves(data)[0].shape[0]
     n_mb = batch_size // minibatch_size
+    perm = jax.random.permutation(key, batch_size)
+    return jax.tree.map(lambda x: x[perm].reshape((n_mb, minibatch_size) + x.shape[1:]), data)
 
-    def step(c: Any, mb: Any) -> tuple[Any, Any]:
-        c, info = body(c, device_loops.opaque(zero, mb))
-        return c, device_loops.opaque(zero, info)
+
+def minibatch_epochs(body: Callable, carry: Any, data: Any, minibatch_size: int, epochs: int,
+                     key: jax.Array, unroll: int = 1) -> tuple[Any, Any]:
+    """Scan `body(carry, minibatch) -> (carry, info)` over `epochs` shuffled passes of K-sized minibatches.
+
+    data: a pytree of arrays with a shared leading axis [B]; each epoch scans `epoch_minibatches`
+    of it with its own key (`jax.random.split(key, epochs)`).
+    unroll: minibatch steps per scan iteration (`StaticConfig.learner_unroll`; same arithmetic).
+    Returns the final carry and info stacked to [epochs, B // K].
+    """
+    n_mb = num_minibatches(data, minibatch_size)
 
     def epoch(c: Any, k: jax.Array) -> tuple[Any, Any]:
-        perm = jax.random.permutation(k, batch_size)
-        shuffled = jax.tree.map(lambda x: x[perm].reshape((n_mb, minibatch_size) + x.shape[1:]), data)
-        c, info = jax.lax.scan(step, c, shuffled, unroll=min(unroll, n_mb))
-        return c, device_loops.opaque(zero, info)
+        return jax.lax.scan(body, c, epoch_minibatches(k, data, minibatch_size), unroll=min(unroll, n_mb))
 
     return jax.lax.scan(epoch, carry, jax.random.split(key, epochs))
 
 
-def batch_epochs(body: Callable, carry: Any, batch: Batch, static, key: jax.Array,
-                 zero: jax.Array | None = None) -> tuple[Any, Any]:
-    """`minibatch_epochs` over a Batch with `static`'s minibatch size, epochs and unroll: `body(carry,
-    mb: Batch)` gets K rows of every field and the shared log_std_old (which is not shuffled)."""
-    body_mb = lambda c, mb: body(c, mb._replace(log_std_old=batch.log_std_old))  # noqa: E731
-    return minibatch_epochs(body_mb, carry, batch._replace(log_std_old=None), static.minibatch_size, static.epochs,
-                            key, static.learner_unroll, zero)
+def learn(learner: Learner, state: AlgoState, batch: Batch, hp, key: jax.Array, progress: jax.Array):
+    """An algorithm's update: `learner.prepare`, `minibatch_epochs` of `learner.minibatch`, `learner.finish`."""
+    carry, data, ctx = learner.prepare(state, batch, hp, progress)
+    carry, info = minibatch_epochs(lambda c, mb: learner.minibatch(c, mb, ctx), carry, data,
+                                   learner.minibatch_size, learner.epochs, key, learner.unroll)
+    return learner.finish(carry, batch, hp, ctx, info)
 
 
-def minibatch_update(minibatch: Callable, static) -> Callable:
-    """update(state, batch, hp, key, progress) applying `minibatch(state, mb: Batch, hp) -> (state, info)`
-    over `static.epochs` shuffled passes of `static.minibatch_size`; info averaged over all minibatches.
-    `minibatch` gets `scheduled(hp, progress)` (the learning rates of this iteration) and the batch after
-    `prepare_advantages`."""
+def _mean_info(state: AlgoState, batch: Batch, hp, ctx, info) -> tuple[AlgoState, dict]:
+    """The default `finish`: the state, and every info entry averaged over all minibatch steps."""
+    del batch, hp, ctx
+    return state, jax.tree.map(jnp.mean, info)
 
-    def update(state: AlgoState, batch: Batch, hp, key: jax.Array, progress: jax.Array):
-        hp_t = scheduled(hp, progress)
-        state, info = batch_epochs(lambda s, mb: minibatch(s, mb, hp_t), state, prepare_advantages(batch, static),
-                                   static, key, device_loops.runtime_zero(progress))
-        return state, jax.tree.map(jnp.mean, info)
 
-    return update
+def batch_learner(static, minibatch: Callable, context: Callable | None = None,
+                  finish: Callable | None = None) -> Learner:
+    """A `Learner` whose loop carries the AlgoState over the Batch (after `prepare_advantages`) in
+    `static.epochs` shuffled passes of `static.minibatch_size` rows.
+
+    minibatch(state, mb: Batch, ctx) -> (state, info): mb holds K rows of every field and the
+      shared log_std_old (which is not shuffled).
+    context(hp, progress) -> ctx: what every step reads (default `scheduled(hp, progress)`, the
+      learning rates of this iteration).
+    finish(state, batch, hp, ctx, info) -> (state, info): default, info averaged over all steps.
+    """
+    context = context if context is not None else scheduled
+
+    def prepare(state: AlgoState, batch: Batch, hp, progress: jax.Array):
+        data = prepare_advantages(batch, static)
+        return state, data._replace(log_std_old=None), (context(hp, progress), data.log_std_old)
+
+    def step(state: AlgoState, mb: Batch, ctx):
+        inner, log_std_old = ctx
+        return minibatch(state, mb._replace(log_std_old=log_std_old), inner)
+
+    def done(state: AlgoState, batch: Batch, hp, ctx, info):
+        return (finish or _mean_info)(state, batch, hp, ctx[0], info)
+
+    return Learner(prepare, step, done, static.minibatch_size, static.epochs, static.learner_unroll)
 
 
 def tree_all_finite(tree: Any) -> jax.Array:

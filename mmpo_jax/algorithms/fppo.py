@@ -50,4 +50,4 @@ def make(static, nets: Networks) -> base.Algorithm:
         new = state.replace(policy=policy, value=value, opt=FPPOOpt(opt_pi, opt_v))
         return new, {"loss_objective": neg_obj, "divergence": info.divergence, "loss_value": l_v}
 
-    return base.Algorithm(init, base.minibatch_update(minibatch, static))
+    return base.Algorithm(init, base.batch_learner(static, minibatch))

@@ -78,4 +78,4 @@ def make(static, nets: Networks) -> base.Algorithm:
                 "ent_ramp_active": ent_info.active.astype(jnp.float32)}
         return new, info
 
-    return base.Algorithm(init, base.minibatch_update(minibatch, static))
+    return base.Algorithm(init, base.batch_learner(static, minibatch))

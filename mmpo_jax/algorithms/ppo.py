@@ -21,7 +21,7 @@ import jax
 import jax.numpy as jnp
 import optax
 
-from mmpo_jax import device_loops, divergences, losses
+from mmpo_jax import divergences, losses
 from mmpo_jax.algorithms import base
 from mmpo_jax.networks import Networks, gaussian_log_prob
 
@@ -81,12 +81,11 @@ def make(static, nets: Networks, adaptive_kl: bool = False) -> base.Algorithm:
         info["grad_norm"] = g_norm
         return state.replace(policy=policy, value=value, opt=PPOOpt(adam_state)), info
 
-    def update(state: base.AlgoState, batch: base.Batch, hp, key, progress):
+    def context(hp, progress):
         frac = 1.0 - progress if static.anneal else 1.0
-        lr, clip = hp.lr * frac, hp.clip * frac
-        state, info = base.batch_epochs(lambda s, mb: minibatch(s, mb, hp, lr, clip), state,
-                                        base.prepare_advantages(batch, static), static, key,
-                                        device_loops.runtime_zero(progress))
+        return hp, hp.lr * frac, hp.clip * frac
+
+    def finish(state: base.AlgoState, batch: base.Batch, hp, ctx, info):
         info = jax.tree.map(jnp.mean, info)
         if adaptive_kl:
             mean, log_std = nets.policy(state.policy, batch.obs)
@@ -96,7 +95,8 @@ def make(static, nets: Networks, adaptive_kl: bool = False) -> base.Algorithm:
             state = state.replace(extra=PPOKLExtra(b))
             info["beta_kl"] = b
         else:
-            info["clip_range"] = jnp.asarray(clip, jnp.float32)
+            info["clip_range"] = jnp.asarray(ctx[2], jnp.float32)
         return state, info
 
-    return base.Algorithm(init, update)
+    learner = base.batch_learner(static, lambda s, mb, ctx: minibatch(s, mb, *ctx), context, finish)
+    return base.Algorithm(init, learner)

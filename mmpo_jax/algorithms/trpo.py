@@ -6,7 +6,7 @@ alpha-divergence with the traced `alpha`; for any f with f''(1) = 1 both equal t
 Appendix B). CG with damping, full step sqrt(2 delta / s^T H s) s, batched backtracking line search
 accepting the first step with surrogate improvement > 0 and mean divergence <= 1.5 delta.
 Advantages are normalised over the whole batch (baselines trpo_mpi). The value function is fitted by
-Adam (lr_value, default 1e-3) for `value_epochs` epochs of `value_minibatch`.
+Adam (lr_value, default 1e-3) for `value_epochs` epochs of `value_minibatch`: the learner's loop.
 """
 
 from __future__ import annotations
@@ -16,8 +16,8 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
-from mmpo_jax import device_loops, divergences, losses
-from mmpo_jax import trpo as tr
+from mmpo_jax import divergences, losses
+from mmpo_jax import trust_region as tr
 from mmpo_jax.algorithms import base
 from mmpo_jax.networks import Networks, gaussian_log_prob
 
@@ -55,26 +55,29 @@ def make(static, nets: Networks) -> base.Algorithm:
         return tr.trust_region_update(surrogate, divergence, policy, hp.delta, damping=hp.damping,
                                       cg_iters=static.cg_iters, ls_steps=static.ls_steps)
 
-    def value_step(state: base.AlgoState, batch: base.Batch, hp, key, zero):
-        def body(carry, mb):
-            value, opt_v = carry
-            obs, returns = mb
-            v_fn = lambda v: losses.value_loss(nets.value(v, obs), returns)  # noqa: E731
-            (l_v, _), g = jax.value_and_grad(v_fn, has_aux=True)(value)
-            value, opt_v = base.adam_step(value, g, opt_v, hp.lr_value)
-            return (value, opt_v), l_v
-
-        (value, opt_v), l_v = base.minibatch_epochs(body, (state.value, state.opt.value), (batch.obs, batch.returns),
-                                                    static.value_minibatch, static.value_epochs, key,
-                                                    static.learner_unroll, zero)
-        return value, opt_v, jnp.mean(l_v)
-
-    def update(state: base.AlgoState, batch: base.Batch, hp, key, progress):
+    def prepare(state: base.AlgoState, batch: base.Batch, hp, progress):
+        """The policy step, then the value fit's loop carry (value, Adam state) and data (obs, returns)."""
+        del progress
         policy, info = policy_step(state.policy, batch, hp)
-        value, opt_v, l_v = value_step(state, batch, hp, key, device_loops.runtime_zero(progress))
-        new = state.replace(policy=policy, value=value, opt=TRPOOpt(opt_v))
+        return (state.value, state.opt.value), (batch.obs, batch.returns), (hp, state.replace(policy=policy), info)
+
+    def value_minibatch(carry, mb, ctx):
+        value, opt_v = carry
+        obs, returns = mb
+        v_fn = lambda v: losses.value_loss(nets.value(v, obs), returns)  # noqa: E731
+        (l_v, _), g = jax.value_and_grad(v_fn, has_aux=True)(value)
+        value, opt_v = base.adam_step(value, g, opt_v, ctx[0].lr_value)
+        return (value, opt_v), l_v
+
+    def finish(carry, batch: base.Batch, hp, ctx, l_v):
+        del batch, hp
+        value, opt_v = carry
+        _, state, info = ctx
+        new = state.replace(value=value, opt=TRPOOpt(opt_v))
         return new, {"step_accepted": info.accepted.astype(jnp.float32), "step_fraction": info.step_fraction,
                      "surrogate_improvement": info.improvement, "divergence": info.divergence,
-                     "loss_value": l_v}
+                     "loss_value": jnp.mean(l_v)}
 
-    return base.Algorithm(init, update)
+    learner = base.Learner(prepare, value_minibatch, finish, static.value_minibatch, static.value_epochs,
+                           static.learner_unroll)
+    return base.Algorithm(init, learner)

@@ -1,4 +1,4 @@
-"""Tests for mmpo_jax.trpo: CG, Hessian-vector products, step size, batched line search, full update."""
+"""Tests for mmpo_jax.trust_region: CG, Hessian-vector products, step size, batched line search, full update."""
 
 import chex
 import jax
@@ -8,7 +8,7 @@ import pytest
 from jax.flatten_util import ravel_pytree
 
 from mmpo_jax import divergences as dv
-from mmpo_jax import trpo
+from mmpo_jax import trust_region
 
 
 def random_spd(key, n, cond=10.0):
@@ -24,7 +24,7 @@ def test_cg_matches_solve(seed):
     k1, k2 = jax.random.split(jax.random.PRNGKey(seed))
     a = random_spd(k1, 8)
     b = jax.random.normal(k2, (8,))
-    x = jax.jit(lambda a, b: trpo.conjugate_gradient(lambda v: a @ v, b, 12))(a, b)
+    x = jax.jit(lambda a, b: trust_region.conjugate_gradient(lambda v: a @ v, b, 12))(a, b)
     np.testing.assert_allclose(x, jnp.linalg.solve(a, b), rtol=1e-3, atol=1e-4)
 
 
@@ -32,7 +32,7 @@ def test_cg_few_iterations_reduce_residual_monotonically_enough():
     k1, k2 = jax.random.split(jax.random.PRNGKey(3))
     a = random_spd(k1, 20, cond=10.0)
     b = jax.random.normal(k2, (20,))
-    res = [float(jnp.linalg.norm(a @ trpo.conjugate_gradient(lambda v: a @ v, b, k) - b))
+    res = [float(jnp.linalg.norm(a @ trust_region.conjugate_gradient(lambda v: a @ v, b, k) - b))
            for k in (0, 2, 5, 20)]
     assert res[0] == pytest.approx(float(jnp.linalg.norm(b)))
     assert res[1] < res[0] and res[2] < res[1] and res[3] < 1e-3 * res[0]
@@ -45,20 +45,20 @@ def test_cg_pytree_matches_flat_solve():
     flat_b, unravel = ravel_pytree(b)
     a = random_spd(jax.random.PRNGKey(5), flat_b.size)
     matvec = lambda v: unravel(a @ ravel_pytree(v)[0])  # noqa: E731
-    x = trpo.conjugate_gradient(matvec, b, 12)
+    x = trust_region.conjugate_gradient(matvec, b, 12)
     chex.assert_trees_all_equal_shapes(x, b)
     np.testing.assert_allclose(ravel_pytree(x)[0], jnp.linalg.solve(a, flat_b), rtol=1e-3, atol=1e-4)
 
 
 def test_cg_zero_residual_is_not_nan():
     a = random_spd(jax.random.PRNGKey(6), 4)
-    x0 = trpo.conjugate_gradient(lambda v: a @ v, jnp.zeros(4), 10)
+    x0 = trust_region.conjugate_gradient(lambda v: a @ v, jnp.zeros(4), 10)
     np.testing.assert_array_equal(x0, 0.0)
     # identity: exact after one step, then the residual is exactly 0 for the remaining 49
     b = jnp.array([1.0, -2.0, 3.0])
-    x = trpo.conjugate_gradient(lambda v: v, b, 50)
+    x = trust_region.conjugate_gradient(lambda v: v, b, 50)
     np.testing.assert_allclose(x, b, rtol=1e-6)
-    g = jax.grad(lambda b: jnp.sum(trpo.conjugate_gradient(lambda v: 2.0 * v, b, 20)))(b)
+    g = jax.grad(lambda b: jnp.sum(trust_region.conjugate_gradient(lambda v: 2.0 * v, b, 20)))(b)
     assert np.all(np.isfinite(g))
 
 
@@ -66,13 +66,13 @@ def test_cg_vmap_over_problems():
     keys = jax.random.split(jax.random.PRNGKey(7), 4)
     mats = jax.jit(jax.vmap(lambda k: random_spd(k, 6)))(keys)
     bs = jax.random.normal(jax.random.PRNGKey(8), (4, 6))
-    xs = jax.jit(jax.vmap(lambda a, b: trpo.conjugate_gradient(lambda v: a @ v, b, 10)))(mats, bs)
+    xs = jax.jit(jax.vmap(lambda a, b: trust_region.conjugate_gradient(lambda v: a @ v, b, 10)))(mats, bs)
     np.testing.assert_allclose(xs, jnp.linalg.solve(mats, bs[..., None])[..., 0], rtol=1e-3, atol=1e-4)
 
 
 def test_cg_bad_matvec_shape_raises():
     with pytest.raises(ValueError, match=r"\(2,\).*\(3,\)"):
-        trpo.conjugate_gradient(lambda v: jnp.zeros(3), jnp.zeros(2), 3)
+        trust_region.conjugate_gradient(lambda v: jnp.zeros(3), jnp.zeros(2), 3)
 
 
 # ---------------------------------------------------------------- Hessian-vector products
@@ -109,7 +109,7 @@ def test_hvp_matches_dense_hessian_on_tiny_policy():
     flat_p, unravel = ravel_pytree(p)
     dense = jax.jit(jax.hessian(lambda f: fn(unravel(f))))(flat_p)
     v = unravel(jax.random.normal(jax.random.PRNGKey(12), flat_p.shape))
-    hvp = jax.jit(lambda p, v, damping: trpo.hessian_vector_product(fn, p, damping)(v))
+    hvp = jax.jit(lambda p, v, damping: trust_region.hessian_vector_product(fn, p, damping)(v))
     for damping in (0.0, 0.1):
         hv = hvp(p, v, damping)
         chex.assert_trees_all_equal_shapes(hv, v)
@@ -120,7 +120,7 @@ def test_hvp_matches_dense_hessian_on_tiny_policy():
 
 def test_hvp_of_quadratic():
     a = random_spd(jax.random.PRNGKey(13), 5)
-    hv = trpo.hessian_vector_product(lambda x: 0.5 * x @ a @ x, jnp.ones(5), 0.5)(jnp.arange(5.0))
+    hv = trust_region.hessian_vector_product(lambda x: 0.5 * x @ a @ x, jnp.ones(5), 0.5)(jnp.arange(5.0))
     np.testing.assert_allclose(hv, a @ jnp.arange(5.0) + 0.5 * jnp.arange(5.0), rtol=1e-5)
 
 
@@ -130,22 +130,22 @@ def test_trust_region_step_hand_value_and_guards():
     g = {"a": jnp.array([1.0, 0.0])}
     s = {"a": jnp.array([2.0, 0.0])}
     hs = {"a": jnp.array([1.0, 0.0])}  # s^T H s = 2
-    d = trpo.trust_region_step(g, s, hs, 0.01)
+    d = trust_region.trust_region_step(g, s, hs, 0.01)
     np.testing.assert_allclose(d["a"], np.sqrt(2 * 0.01 / 2.0) * np.array([2.0, 0.0]), rtol=1e-6)
     # 0.5 d^T H d = delta
     np.testing.assert_allclose(0.5 * jnp.vdot(d["a"], np.sqrt(2 * 0.01 / 2.0) * hs["a"]), 0.01, rtol=1e-5)
     for bad_hs in (jnp.zeros(2), jnp.array([-1.0, 0.0]), jnp.array([1e-38, 0.0])):
-        d = trpo.trust_region_step(g, s, {"a": bad_hs}, 0.01)
+        d = trust_region.trust_region_step(g, s, {"a": bad_hs}, 0.01)
         np.testing.assert_array_equal(d["a"], 0.0)
-    d = trpo.trust_region_step({"a": -g["a"]}, s, hs, 0.01)  # s not an ascent direction
+    d = trust_region.trust_region_step({"a": -g["a"]}, s, hs, 0.01)  # s not an ascent direction
     np.testing.assert_array_equal(d["a"], 0.0)
-    d = trpo.trust_region_step({"a": jnp.zeros(2)}, {"a": jnp.zeros(2)}, {"a": jnp.zeros(2)}, 0.01)
+    d = trust_region.trust_region_step({"a": jnp.zeros(2)}, {"a": jnp.zeros(2)}, {"a": jnp.zeros(2)}, 0.01)
     np.testing.assert_array_equal(d["a"], 0.0)
 
 
 def test_trust_region_step_shape_mismatch_raises():
     with pytest.raises(AssertionError, match=r"\(2,\) != \(3,\)"):
-        trpo.trust_region_step({"a": jnp.zeros(2)}, {"a": jnp.zeros(3)}, {"a": jnp.zeros(2)}, 0.1)
+        trust_region.trust_region_step({"a": jnp.zeros(2)}, {"a": jnp.zeros(3)}, {"a": jnp.zeros(2)}, 0.1)
 
 
 # ---------------------------------------------------------------- line search
@@ -186,7 +186,7 @@ def test_line_search_selects_first_acceptable_under_vmap():
 
     def one(p0, d, delta, k):
         s, dv_ = ls_problem(p0, d, delta, k)
-        return trpo.backtracking_line_search(s, dv_, p0, d, delta)
+        return trust_region.backtracking_line_search(s, dv_, p0, d, delta)
 
     new, info = jax.jit(jax.vmap(one))(p0, d, delta, k)
     exp = np.array([expected_fraction(d[i], float(delta[i]), float(k[i])) for i in range(b)])
@@ -205,7 +205,7 @@ def test_line_search_rejects_nan_candidates():
     d = jnp.ones(2)
     surrogate = lambda p: jnp.where(jnp.sum(p) > 1.0, jnp.nan, jnp.sum(p))  # noqa: E731
     divergence = lambda p: 0.0 * jnp.sum(p)  # noqa: E731
-    new, info = trpo.backtracking_line_search(surrogate, divergence, p0, d, 1.0)
+    new, info = trust_region.backtracking_line_search(surrogate, divergence, p0, d, 1.0)
     assert float(info.step_fraction) == 0.5  # j=0 gives NaN, j=1 (sum = 1) is fine
     np.testing.assert_allclose(new, 0.5 * d)
 
@@ -218,7 +218,7 @@ def test_trust_region_update_quadratic_matches_analytic():
     surrogate = lambda p: jnp.vdot(g, p)  # noqa: E731
     divergence = lambda p: 0.5 * p @ f @ p  # noqa: E731
     delta, damping = 0.01, 0.1
-    new, info = jax.jit(lambda p, dl: trpo.trust_region_update(surrogate, divergence, p, dl, damping=damping,
+    new, info = jax.jit(lambda p, dl: trust_region.trust_region_update(surrogate, divergence, p, dl, damping=damping,
                                                                cg_iters=10))(jnp.zeros(4), delta)
     fd = np.asarray(f, np.float64) + damping * np.eye(4)
     s = np.linalg.solve(fd, np.asarray(g, np.float64))
@@ -246,7 +246,7 @@ def tiny_policy_problem(key):
 
 
 P_OLD, SURROGATE, MEAN_KL = tiny_policy_problem(jax.random.PRNGKey(21))
-kl_update = jax.jit(lambda p, dl: trpo.trust_region_update(SURROGATE, MEAN_KL, p, dl))
+kl_update = jax.jit(lambda p, dl: trust_region.trust_region_update(SURROGATE, MEAN_KL, p, dl))
 
 
 def test_trust_region_update_on_tiny_policy_respects_bound():
@@ -268,7 +268,7 @@ def test_trust_region_update_alpha_divergence_and_vmap_over_delta():
         def divergence(p):
             mean, ls = policy(p, OBS)
             return jnp.mean(dv.gaussian_alpha_divergence(mean_old, ls_old, mean, ls, alpha))
-        return trpo.trust_region_update(surrogate, divergence, p_old, delta)
+        return trust_region.trust_region_update(surrogate, divergence, p_old, delta)
 
     deltas = jnp.array([0.002, 0.01, 0.05])
     alphas = jnp.array([0.5, 1.0, -1.0])
@@ -291,7 +291,7 @@ class TestTRPOTransforms(chex.TestCase):
     def test_update_variants(self):
         f = jnp.diag(jnp.array([1.0, 2.0]))
         g = jnp.array([1.0, 1.0])
-        fn = self.variant(lambda p, d: trpo.trust_region_update(lambda x: jnp.vdot(g, x),
+        fn = self.variant(lambda p, d: trust_region.trust_region_update(lambda x: jnp.vdot(g, x),
                                                                 lambda x: 0.5 * x @ f @ x, p, d, damping=0.0,
                                                                 cg_iters=2))
         new, info = fn(jnp.zeros(2), 0.01)
@@ -302,5 +302,5 @@ class TestTRPOTransforms(chex.TestCase):
     @chex.variants(with_jit=True, without_jit=True)
     def test_cg_variants(self):
         a = jnp.array([[3.0, 1.0], [1.0, 2.0]])
-        x = self.variant(lambda b: trpo.conjugate_gradient(lambda v: a @ v, b, 2))(jnp.array([1.0, 0.0]))
+        x = self.variant(lambda b: trust_region.conjugate_gradient(lambda v: a @ v, b, 2))(jnp.array([1.0, 0.0]))
         np.testing.assert_allclose(x, jnp.linalg.solve(a, jnp.array([1.0, 0.0])), rtol=1e-5)
