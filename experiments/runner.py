@@ -209,7 +209,7 @@ def env_identity(env) -> dict:
     """Env settings a run's checkpoints must match besides its StaticConfig: MJX's Cholesky choice
     (`envs.make`'s `cholesky`; rounding-level differences, but a resumed run must end where the
     uninterrupted one would). Stored only when it is not "jax", the choice of every run before
-    envs.DEFAULT_CHOLESKY, so those checkpoints still resume under MMPO_JAX_CHOLESKY=jax and, under
+    envs.DEFAULT_CHOLESKY, so those checkpoints still resume with `cholesky="jax"` and, under
     another choice, refuse with an error naming `cholesky`. Likewise MJX's solver iteration cap
     (`envs.DEFAULT_SOLVER_ITERATIONS`, or the sweep key solver_iterations) when it is not brax's:
     IP, Reacher and Swimmer checkpoints written at brax's value before the caps existed refuse to

@@ -32,7 +32,7 @@ Conventions:
 - MJX's dense Cholesky factor and solves (`cholesky=`): `mmpo_jax.small_linalg`'s unrolled
   elementwise version ("unrolled") or jax.scipy.linalg's ("jax": LAPACK on CPU, cuSOLVER / cuBLAS
   batched calls on GPU). `DEFAULT_CHOLESKY` picks per task from GPU measurements ("unrolled" on six
-  tasks, "jax" on halfcheetah); $MMPO_JAX_CHOLESKY overrides it for every task. Trajectories agree
+  tasks, "jax" on halfcheetah); `make(name, cholesky=...)` overrides it. Trajectories agree
   to rounding (`tests/test_small_linalg.py`, `python -m experiments.bench cholesky`).
 - `point_mass` (TOY_NAMES) is a tiny pure-JAX task with the same interface, for fast CPU tests.
 """
@@ -40,7 +40,6 @@ Conventions:
 from __future__ import annotations
 
 import contextlib
-import os
 from typing import Any, NamedTuple
 
 import jax
@@ -366,13 +365,9 @@ where it takes 2-5 iterations; the caps remove that wait. The evidence:
 
 
 CHOLESKY_CHOICES = ("jax", "unrolled")
-CHOLESKY_ENV_VAR = "MMPO_JAX_CHOLESKY"
-"""When set, $MMPO_JAX_CHOLESKY (one of CHOLESKY_CHOICES) replaces `DEFAULT_CHOLESKY` for every task
-`make` builds without an explicit `cholesky=`, so a whole process (a sweep, the benchmark and its
-child processes) can switch without new arguments."""
 
 DEFAULT_CHOLESKY = {name: "unrolled" for name in NAMES} | {"halfcheetah": "jax", "point_mass": "jax"}
-"""`make`'s per-task `cholesky` when neither the argument nor $MMPO_JAX_CHOLESKY says otherwise.
+"""`make`'s per-task `cholesky` when the argument is None.
 
 "unrolled" where a GPU ran raw stepping and training faster with it
 (`benchmarks/nvidia-h100-2026-12-16-cholesky/`: inverted_pendulum, inverted_double_pendulum, reacher,
@@ -381,10 +376,10 @@ point_mass has no MJX."""
 
 
 def resolve_cholesky(name: str, cholesky: str | None = None) -> str:
-    """The Cholesky choice `make(name, cholesky=...)` uses: the argument, else $MMPO_JAX_CHOLESKY,
-    else DEFAULT_CHOLESKY[name]. Raises ValueError naming the bad value and CHOLESKY_CHOICES."""
+    """The Cholesky choice `make(name, cholesky=...)` uses: the argument, else DEFAULT_CHOLESKY[name].
+    Raises ValueError naming the bad value and CHOLESKY_CHOICES."""
     if cholesky is None:
-        cholesky = os.environ.get(CHOLESKY_ENV_VAR) or DEFAULT_CHOLESKY[name]
+        cholesky = DEFAULT_CHOLESKY[name]
     if cholesky not in CHOLESKY_CHOICES:
         raise ValueError(f"unknown cholesky={cholesky!r}; choices: {CHOLESKY_CHOICES}")
     return cholesky
@@ -415,8 +410,8 @@ def make(
       DEFAULT_LS_ITERATIONS (8). Setting either for the toy is an error.
     cholesky: where MJX's dense Cholesky factor / solves come from: "jax" (jax.scipy.linalg: LAPACK
       on CPU, cuSOLVER / cuBLAS batched calls on GPU) or "unrolled" (`mmpo_jax.small_linalg`: the
-      same factorisation as fused elementwise arithmetic); None: $MMPO_JAX_CHOLESKY, else
-      DEFAULT_CHOLESKY[name] (`resolve_cholesky`).
+      same factorisation as fused elementwise arithmetic); None: DEFAULT_CHOLESKY[name]
+      (`resolve_cholesky`).
     options: passed to the brax environment's constructor (e.g. reset_noise_scale) or to
       `PointMass` (speed, action_cost, terminate_distance).
     """

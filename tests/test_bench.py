@@ -65,15 +65,15 @@ def test_budget():
     assert common.Budget(max_seconds=0).allows("x")  # 0 = no limit
 
 
-def test_environment_record_names_the_cholesky_choice_without_touching_the_environment(monkeypatch):
-    monkeypatch.delenv(envs.CHOLESKY_ENV_VAR, raising=False)
+def test_environment_record_names_the_cholesky_choice_without_touching_the_environment():
+    before = dict(os.environ)
     assert common.environment_info(_flags("cholesky=unrolled"))["cholesky"] == "unrolled"
     assert common.environment_info(_flags())["cholesky"].startswith("per task")
     with pytest.raises(SystemExit, match="bad cholesky"):
         from experiments.bench.cli import main
 
         main(["raw", "tasks=point_mass", "cholesky=lapack", "out=/nonexistent/x"])
-    assert envs.CHOLESKY_ENV_VAR not in os.environ and not os.path.exists("/nonexistent/x")
+    assert dict(os.environ) == before and not os.path.exists("/nonexistent/x")
 
 
 def test_disable_bits_switch_physics_parts_off_and_a_bad_name_is_named():

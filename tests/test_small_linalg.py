@@ -115,21 +115,17 @@ def test_unrolled_env_keeps_the_task_and_drops_the_library_calls():
     assert bool(jnp.any(term))  # falls and resets are covered
 
 
-def test_make_rejects_an_unknown_cholesky_and_reads_the_environment(monkeypatch):
+def test_make_rejects_an_unknown_cholesky():
     with pytest.raises(ValueError, match=r"cholesky='lapack'.*\('jax', 'unrolled'\)"):
         envs.make("point_mass", cholesky="lapack")
-    monkeypatch.setenv(envs.CHOLESKY_ENV_VAR, "bogus")
-    with pytest.raises(ValueError, match="bogus"):
-        envs.make("point_mass")
 
 
-def test_the_default_cholesky_is_per_task_and_the_environment_overrides_it(monkeypatch):
-    monkeypatch.delenv(envs.CHOLESKY_ENV_VAR, raising=False)
+def test_the_default_cholesky_is_per_task_and_the_argument_overrides_it(monkeypatch):
+    monkeypatch.setenv("MMPO_JAX_CHOLESKY", "jax")  # no longer read: the choice is make's argument alone
     assert set(envs.DEFAULT_CHOLESKY) == set(envs.NAMES) | set(envs.TOY_NAMES)
     assert envs.resolve_cholesky("hopper") == "unrolled" and envs.resolve_cholesky("halfcheetah") == "jax"
     assert envs.resolve_cholesky("halfcheetah", "unrolled") == "unrolled"  # the argument wins
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         assert envs.make("inverted_pendulum").cholesky == "unrolled"
-    monkeypatch.setenv(envs.CHOLESKY_ENV_VAR, "jax")
-    assert envs.resolve_cholesky("hopper") == "jax" and envs.resolve_cholesky("hopper", "unrolled") == "unrolled"
+        assert envs.make("inverted_pendulum", cholesky="jax").cholesky == "jax"

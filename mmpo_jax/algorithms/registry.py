@@ -17,7 +17,7 @@ assert tuple(_MAKERS) == ALGOS
 
 
 def get_algorithm(static, nets: Networks) -> base.Algorithm:
-    """The `Algorithm(init, update)` pair named by `static.algo`."""
+    """The `Algorithm(init, learner)` named by `static.algo`."""
     if static.algo not in _MAKERS:
         raise ConfigError(f"unknown algo {static.algo!r}; valid choices: {', '.join(ALGOS)}")
     return _MAKERS[static.algo](static, nets)
