@@ -6,7 +6,8 @@ arguments of the train function, so one compiled program serves a whole grid of 
 Principle 1). Never branch in Python on a `Hyperparams` field.
 
 Defaults are the thesis' (Tables A.1, A.2) for MMPO and f-PPO, OpenAI baselines' for TRPO and PPO
-(SPEC sections 5, 6). `beta=None` (MMPO without the entropy term) is encoded as `beta=+inf`: the
+(SPEC sections 5, 6); each algorithm module declares its own (`HPARAMS`, `STATIC_DEFAULTS`,
+`HPARAM_DEFAULTS`) and this module collects them (`ALGO_HPARAMS`, `default_static`, `default_hparams`). `beta=None` (MMPO without the entropy term) is encoded as `beta=+inf`: the
 entropy ramp `max(dH - beta, 0)` is then identically 0 with zero gradient, so a grid mixing MMPO
 and MMPO+Ent still compiles once.
 """
@@ -19,6 +20,8 @@ from typing import Any
 
 import flax.struct
 import jax.numpy as jnp
+
+from mmpo_jax.algorithms import fppo, mmpo, ppo, trpo
 
 ALGOS = ("mmpo", "fppo", "trpo", "ppo", "ppo_kl")
 
@@ -210,31 +213,20 @@ STATIC_NAMES = tuple(f.name for f in dataclasses.fields(StaticConfig))
 STATIC_KEYS: dict[str, tuple[str, tuple[str, ...]]] = {
     f.name: (f.metadata["cli"], f.metadata["choices"]) for f in dataclasses.fields(StaticConfig) if "cli" in f.metadata}
 
+# Each algorithm's hyperparameters and defaults, declared beside its code (`HPARAMS`,
+# `STATIC_DEFAULTS`, `HPARAM_DEFAULTS` in mmpo_jax.algorithms.<module>; the algorithm modules do
+# not import this one).
+_DECLARED = {"mmpo": (mmpo.HPARAMS, mmpo.STATIC_DEFAULTS, mmpo.HPARAM_DEFAULTS),
+             "fppo": (fppo.HPARAMS, fppo.STATIC_DEFAULTS, fppo.HPARAM_DEFAULTS),
+             "trpo": (trpo.HPARAMS, trpo.STATIC_DEFAULTS, trpo.HPARAM_DEFAULTS),
+             "ppo": (ppo.HPARAMS, ppo.STATIC_DEFAULTS, ppo.HPARAM_DEFAULTS),
+             "ppo_kl": (ppo.KL_HPARAMS, ppo.KL_STATIC_DEFAULTS, ppo.KL_HPARAM_DEFAULTS)}
+assert tuple(_DECLARED) == ALGOS
 # The hyperparameters each algorithm reads (the CLI rejects the others for that algorithm).
-ALGO_HPARAMS: dict[str, tuple[str, ...]] = {
-    "mmpo": ("eps", "beta", "lr", "lr_value", "lr_decay", "kl_direction", "gamma", "lam"),
-    "fppo": ("alpha", "beta_f", "lr", "lr_value", "lr_decay", "gamma", "lam"),
-    "trpo": ("delta", "alpha", "damping", "lr_value", "gamma", "lam"),
-    "ppo": ("lr", "clip", "gamma", "lam", "value_coef", "max_grad_norm"),
-    "ppo_kl": ("lr", "kl_target", "beta_kl", "gamma", "lam", "value_coef", "max_grad_norm"),
-}
-
+ALGO_HPARAMS: dict[str, tuple[str, ...]] = {a: d[0] for a, d in _DECLARED.items()}
 # Per-algorithm defaults that differ from the dataclass defaults.
-_STATIC_DEFAULTS: dict[str, dict[str, Any]] = {
-    "mmpo": dict(steps_per_iter=2048, epochs=10, minibatch_size=64),  # Table A.1
-    "fppo": dict(steps_per_iter=2048, epochs=10, minibatch_size=128),  # Table A.2
-    "trpo": dict(steps_per_iter=1024, epochs=1, minibatch_size=1024, value_epochs=5, value_minibatch=64),
-    "ppo": dict(steps_per_iter=2048, epochs=10, minibatch_size=64, anneal=True),  # 32 minibatches
-    "ppo_kl": dict(steps_per_iter=2048, epochs=10, minibatch_size=64, anneal=False),
-}
-_HPARAM_DEFAULTS: dict[str, dict[str, Any]] = {
-    "mmpo": dict(lr=3e-4, lr_value=3e-4, gamma=0.99, lam=0.95, lr_decay=1.0, kl_direction=0.0),
-    "fppo": dict(lr=3e-4, lr_value=3e-4, gamma=0.99, lam=0.95, beta_f=2.0, lr_decay=1.0),
-    "trpo": dict(lr_value=1e-3, gamma=0.99, lam=0.98, delta=0.01, damping=0.1),
-    "ppo": dict(lr=3e-4, gamma=0.99, lam=0.95, clip=0.2, value_coef=0.5, max_grad_norm=0.5),
-    "ppo_kl": dict(lr=3e-4, gamma=0.99, lam=0.95, kl_target=0.01, beta_kl=1.0, value_coef=0.5,
-                   max_grad_norm=0.5),
-}
+_STATIC_DEFAULTS: dict[str, dict[str, Any]] = {a: d[1] for a, d in _DECLARED.items()}
+_HPARAM_DEFAULTS: dict[str, dict[str, Any]] = {a: d[2] for a, d in _DECLARED.items()}
 
 
 def _check_algo(algo: str) -> None:

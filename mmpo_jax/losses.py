@@ -124,6 +124,20 @@ def value_loss(values, returns):
     return mse, ValueInfo(mse=mse, explained_variance=ev)
 
 
+def clipped_value_loss(values, value_old, returns, clip):
+    """OpenAI baselines ppo2's clipped value loss
+    ``0.5 * mean_t max((V(s_t) - R_t)^2, (V_old(s_t) + clip(V(s_t) - V_old(s_t), -c, c) - R_t)^2)``.
+
+    values, value_old, returns [B]; clip: scalar c (may be traced) -> scalar, ValueInfo of the
+    unclipped error (mse = mean (V - R)^2, explained variance of R by V).
+    """
+    chex.assert_rank([values, value_old, returns], 1)
+    chex.assert_equal_shape([values, value_old, returns])
+    v_clipped = value_old + jnp.clip(values - value_old, -clip, clip)
+    loss = 0.5 * jnp.mean(jnp.maximum(jnp.square(values - returns), jnp.square(v_clipped - returns)))
+    return loss, value_loss(values, returns)[1]
+
+
 def ppo_clip_objective(log_ratio, advantages, clip):
     """Sec. 2.3.4: ``mean_t min(r_t A_t, clip(r_t, 1 - c, 1 + c) A_t)``. [B], [B], scalar -> scalar."""
     _check_batch(log_ratio, advantages)

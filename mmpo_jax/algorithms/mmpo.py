@@ -26,6 +26,13 @@ from mmpo_jax.algorithms import base
 from mmpo_jax.networks import Networks, gaussian_log_prob
 
 
+# The hyperparameters MMPO and MMPO+Ent read (the CLI rejects the others) and the defaults that
+# differ from `config.StaticConfig` / `config.Hyperparams` (Table A.1).
+HPARAMS = ("eps", "beta", "lr", "lr_value", "lr_decay", "kl_direction", "gamma", "lam")
+STATIC_DEFAULTS = dict(steps_per_iter=2048, epochs=10, minibatch_size=64)
+HPARAM_DEFAULTS = dict(lr=3e-4, lr_value=3e-4, gamma=0.99, lam=0.95, lr_decay=1.0, kl_direction=0.0)
+
+
 class MMPOOpt(NamedTuple):
     j: object      # Adam_J over all policy parameters
     kl: object     # Adam_KL over all policy parameters

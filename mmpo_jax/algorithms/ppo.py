@@ -26,6 +26,17 @@ from mmpo_jax.algorithms import base
 from mmpo_jax.networks import Networks, gaussian_log_prob
 
 
+# The hyperparameters each variant reads (the CLI rejects the others) and the defaults that differ
+# from `config.StaticConfig` / `config.Hyperparams` (baselines ppo2's mujoco settings: 32 minibatches).
+HPARAMS = ("lr", "clip", "gamma", "lam", "value_coef", "max_grad_norm")
+STATIC_DEFAULTS = dict(steps_per_iter=2048, epochs=10, minibatch_size=64, anneal=True)
+HPARAM_DEFAULTS = dict(lr=3e-4, gamma=0.99, lam=0.95, clip=0.2, value_coef=0.5, max_grad_norm=0.5)
+KL_HPARAMS = ("lr", "kl_target", "beta_kl", "gamma", "lam", "value_coef", "max_grad_norm")
+KL_STATIC_DEFAULTS = dict(steps_per_iter=2048, epochs=10, minibatch_size=64, anneal=False)
+KL_HPARAM_DEFAULTS = dict(lr=3e-4, gamma=0.99, lam=0.95, kl_target=0.01, beta_kl=1.0, value_coef=0.5,
+                          max_grad_norm=0.5)
+
+
 class PPOOpt(NamedTuple):
     adam: object  # one Adam over (policy, value)
 
@@ -38,12 +49,6 @@ def _global_norm(tree) -> jax.Array:
     """Global L2 norm of a pytree (optax.tree.norm where present; older optax: global_norm)."""
     tree_ns = getattr(optax, "tree", None)
     return tree_ns.norm(tree) if tree_ns is not None and hasattr(tree_ns, "norm") else optax.global_norm(tree)
-
-
-def clipped_value_loss(values, value_old, returns, clip):
-    """baselines ppo2's value loss 0.5 * mean(max((V-R)^2, (V_old + clip(V - V_old) - R)^2)); [B] -> ()."""
-    v_clipped = value_old + jnp.clip(values - value_old, -clip, clip)
-    return 0.5 * jnp.mean(jnp.maximum(jnp.square(values - returns), jnp.square(v_clipped - returns)))
 
 
 def make(static, nets: Networks, adaptive_kl: bool = False) -> base.Algorithm:
@@ -67,7 +72,7 @@ def make(static, nets: Networks, adaptive_kl: bool = False) -> base.Algorithm:
             v_loss, _ = losses.value_loss(v, mb.returns)
         else:
             obj, _ = losses.ppo_clip_objective(log_ratio, adv, clip)
-            v_loss = (clipped_value_loss(v, mb.value_old, mb.returns, clip) if static.value_clip
+            v_loss = (losses.clipped_value_loss(v, mb.value_old, mb.returns, clip)[0] if static.value_clip
                       else losses.value_loss(v, mb.returns)[0])
         return -obj + hp.value_coef * v_loss, {"loss_policy": -obj, "loss_value": v_loss}
 
