@@ -230,8 +230,8 @@ def test_shape_mismatch_raises_naming_shapes():
 def test_clipped_value_loss_takes_the_worse_of_the_plain_and_the_clipped_error():
     v, v_old, r = jnp.asarray([1.0, 0.0, 2.0]), jnp.asarray([0.0, 0.0, 2.5]), jnp.asarray([0.0, 1.0, 2.0])
     loss, info = losses.clipped_value_loss(v, v_old, r, 0.2)
-    # row 0: V moved +1 from V_old, clipped to 0.2: errors 1 and 0.2 -> 1; row 1: 1 and 1 -> 1;
-    # row 2: V moved -0.5, clipped to -0.2: V_clipped = 2.3, errors 0 and 0.3 -> 0.09
+    # squared errors, plain and clipped: row 0 (V moved +1, clipped to +0.2): 1 and 0.04 -> 1;
+    # row 1: 1 and 1 -> 1; row 2 (V moved -0.5, clipped to -0.2: V_clipped = 2.3): 0 and 0.09 -> 0.09
     np.testing.assert_allclose(float(loss), 0.5 * (1.0 + 1.0 + 0.09) / 3, rtol=1e-6)
     np.testing.assert_allclose(float(info.mse), float(losses.value_loss(v, r)[0]), rtol=1e-6)
     wide, _ = losses.clipped_value_loss(v, v_old, r, 1e6)  # no clipping: half the plain mean square
