@@ -65,3 +65,23 @@ def test_training_is_bit_identical_with_and_without(algo):
         if jax.dtypes.issubdtype(a.dtype, jax.dtypes.prng_key):
             a, b = jax.random.key_data(a), jax.random.key_data(b)
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+
+
+@pytest.mark.parametrize("algo", ["mmpo", "ppo_kl", "trpo"])
+def test_the_training_loops_update_equals_the_algorithms_own(algo):
+    """`Trainer.update` (the training loop's copy of the learner loop, through `on_device`) and
+    `Algorithm.update` (`base.learn`) give the same bits."""
+    from mmpo_jax.train import make_trainer
+
+    hp = config.default_hparams(algo).as_arrays()
+    trainer = make_trainer(toy_static(algo, total_steps=4 * 256))
+    state = trainer.init(hp, jax.random.PRNGKey(7)).replace(iteration=jnp.int32(1))
+    batch = trainer.collect(state, hp, jax.random.PRNGKey(8))[2]
+    key, progress = jax.random.PRNGKey(9), jnp.float32(1) / trainer.static.num_iterations
+    ours = jax.jit(trainer.update)(state, batch, hp, key)
+    theirs = jax.jit(trainer.algorithm.update)(state.algo, batch, hp, key, progress)
+    assert "xor" in str(jax.make_jaxpr(trainer.update)(state, batch, hp, key))
+    assert "xor" not in str(jax.make_jaxpr(trainer.algorithm.update)(state.algo, batch, hp, key, progress))
+    assert sorted(ours[1]) == sorted(theirs[1])
+    for a, b in zip(jax.tree.leaves(ours), jax.tree.leaves(theirs)):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
