@@ -1,4 +1,4 @@
-"""The thesis' experiments as sweep presets (SPEC section 10), with the thesis' own numbers.
+"""The thesis' experiments as sweep presets, with the thesis' own numbers.
 
 A preset is a list of *groups*; a group is one algorithm with a list of grid points (hyperparameter
 overrides of that algorithm's defaults). All points x seeds of one group and task run as one vmapped,
@@ -17,7 +17,7 @@ import dataclasses
 import math
 from typing import Any
 
-# The seven tasks, in the order of Table 3.4, by brax name (SPEC section 8).
+# The seven tasks, in the order of Table 3.4, by brax name.
 THESIS_TASKS = ("inverted_pendulum", "inverted_double_pendulum", "reacher", "hopper", "swimmer",
                 "halfcheetah", "walker2d")
 THESIS_IDS = {
@@ -88,7 +88,7 @@ class Preset:
 
 NONE = math.inf  # beta=none
 
-# Table 3.3 (normalised score, averaged over 7 tasks x 6 seeds), SPEC section 3's grid.
+# Table 3.3 (normalised score, averaged over 7 tasks x 6 seeds).
 _TABLE_3_3 = [
     (0.01, NONE, 0.904), (0.01, -0.002, 0.890), (0.01, -0.004, 0.849), (0.01, -0.01, 0.861),
     (0.015, NONE, 0.913), (0.015, -0.002, 0.901), (0.015, -0.005, 0.898), (0.015, -0.01, 0.874),

@@ -2,14 +2,14 @@
 
 `StaticConfig` holds Python values that fix array shapes and loop lengths; it is closed over by
 `make_train` and changing it recompiles. `Hyperparams` holds float32 scalars that are *traced*
-arguments of the train function, so one compiled program serves a whole grid of them (DESIGN.md,
-Principle 1). Never branch in Python on a `Hyperparams` field.
+arguments of the train function, so one compiled program serves a whole grid of them. Never branch
+in Python on a `Hyperparams` field.
 
-Defaults are the thesis' (Tables A.1, A.2) for MMPO and f-PPO, OpenAI baselines' for TRPO and PPO
-(SPEC sections 5, 6); each algorithm module declares its own (`HPARAMS`, `STATIC_DEFAULTS`,
-`HPARAM_DEFAULTS`) and this module collects them (`ALGO_HPARAMS`, `default_static`, `default_hparams`). `beta=None` (MMPO without the entropy term) is encoded as `beta=+inf`: the
-entropy ramp `max(dH - beta, 0)` is then identically 0 with zero gradient, so a grid mixing MMPO
-and MMPO+Ent still compiles once.
+Defaults are the thesis' (Tables A.1, A.2) for MMPO and f-PPO, OpenAI baselines' for TRPO and PPO;
+each algorithm module declares its own (`HPARAMS`, `STATIC_DEFAULTS`, `HPARAM_DEFAULTS`) and this
+module collects them (`ALGO_HPARAMS`, `default_static`, `default_hparams`). `beta=None` (MMPO without
+the entropy term) is encoded as `beta=+inf`: the entropy ramp `max(dH - beta, 0)` is then
+identically 0 with zero gradient, so a grid mixing MMPO and MMPO+Ent still compiles once.
 """
 
 from __future__ import annotations
@@ -59,7 +59,7 @@ class StaticConfig:
       total_steps: environment steps per run; iterations = total_steps // steps_per_iter.
       hidden: hidden layer widths of the policy-mean and value MLPs (Table 3.1: 64, 64).
       cg_iters, ls_steps: TRPO conjugate-gradient iterations and backtracking steps.
-      value_epochs, value_minibatch: TRPO value-function fitting (SPEC section 5).
+      value_epochs, value_minibatch: TRPO value-function fitting.
       normalize_obs, scale_reward: running observation normalisation and return-based reward
         scaling (docs/DESIGN_CHOICES.md).
       activation: hidden-layer nonlinearity of both MLPs, "relu" (Table 3.1) or "tanh" (OpenAI
@@ -76,13 +76,13 @@ class StaticConfig:
         or "simultaneous" (both gradients at the same theta).
       divergence: TRPO's constraint, "kl" or "alpha" (the f-constrained variant).
       anneal: PPO-clip's linear annealing of lr and clip range to 0 (thesis Sec. 3.4.3).
-      episode_length: override of the task's time limit (None: SPEC section 8's).
-      action_bounds: how a sampled action meets the action bounds. "clip" (SPEC section 1): the env
+      episode_length: override of the task's time limit (None: the task's own, 1000 steps; 50 for Reacher and point_mass).
+      action_bounds: how a sampled action meets the action bounds. "clip": the env
         gets clip(a, -1, 1), so its control cost sees the clipped action. "simulator": the env gets
         the raw sample, the simulator clamps the controls to the actuators' ctrlrange (MJX, every
         thesis task's actuators are ctrllimited) and the control cost sees the raw action, as in
         gym's -v2 tasks under OpenAI baselines (the thesis' runs). Log-probs use the raw sample in both.
-      eval_episodes: final-score episodes per seed (SPEC section 9: 20).
+      eval_episodes: final-score episodes per seed (the thesis' protocol: 20).
       learner_unroll: minibatch steps per iteration of the learner's `lax.scan` (its `unroll`): a
         GPU lever against per-iteration loop overhead; the arithmetic is the same for every value.
       solver_iterations: MJX's constraint-solver iteration cap (`envs.make`'s `solver_iterations`;

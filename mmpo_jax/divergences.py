@@ -1,6 +1,6 @@
 """Divergences between (diagonal Gaussian) policies: alpha generator, KL, entropy, alpha-divergence.
 
-Conventions (SPEC sections 1, 2 and 4):
+Conventions:
 - ``D_f(P||Q) = integral q f(p/q)``; the alpha generator ``f_a`` is Eq. 4.1.
 - Gaussians are given as ``(mean [..., A], log_std [..., A])`` (``log_std`` broadcasts against the
     mean, e.g. a state-independent ``[A]`` vector); divergences and entropies sum over the last axis
@@ -142,7 +142,7 @@ def gaussian_kl(mean_p, log_std_p, mean_q, log_std_q) -> chex.Array:
 
 
 def gaussian_entropy(log_std: chex.Array) -> chex.Array:
-    """Entropy of a diagonal Gaussian, ``sum_i (log_std_i + 0.5 log(2 pi e))`` (SPEC section 1).
+    """Entropy of a diagonal Gaussian, ``sum_i (log_std_i + 0.5 log(2 pi e))``.
 
     Shapes: [..., A] -> [...].
     """
@@ -178,7 +178,7 @@ def _log_var_gap(b, r):
 
 
 def gaussian_alpha_divergence(mean_p, log_std_p, mean_q, log_std_q, alpha) -> chex.Array:
-    """Closed-form D_alpha(p||q) = integral q f_alpha(p/q) of diagonal Gaussians (SPEC section 2).
+    """Closed-form D_alpha(p||q) = integral q f_alpha(p/q) of diagonal Gaussians.
 
     For a not in {0, 1}: ``D_a = (1 - prod_i I_i) / (a (1 - a))`` with
     ``I_i = integral p_i^a q_i^(1-a)``; ``log I_i = a (1 - a) K_i`` where

@@ -1,4 +1,4 @@
-"""Generalised advantage estimation (Sec. 2.1.3), termination and truncation kept apart (SPEC section 7).
+"""Generalised advantage estimation (Sec. 2.1.3), termination and truncation kept apart.
 
 Shape convention: every array is time-major ``[T, N]`` (T steps of N parallel environments).
 ``next_values[t]`` is V of the TRUE next state s_{t+1} (the final observation of an episode, never

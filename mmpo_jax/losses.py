@@ -159,7 +159,7 @@ def ppo_kl_penalty_objective(log_ratio, advantages, kl, beta_kl):
 
 
 def fppo_objective(log_ratio, advantages, alpha, beta_f):
-    """Eq. 4.4: ``mean_t[r_t A_t] - beta_f mean_t[d_t]``, ``d_t = f_{1-alpha}(r_t)`` (SPEC section 4).
+    """Eq. 4.4: ``mean_t[r_t A_t] - beta_f mean_t[d_t]``, ``d_t = f_{1-alpha}(r_t)``.
 
     ``mean_t d_t`` estimates ``D_alpha(pi_old || pi_theta)`` from a_t ~ pi_old.
     log_ratio, advantages [B]; alpha, beta_f scalars (traced) -> scalar.

@@ -1,4 +1,4 @@
-"""Policy-mean and value MLPs (Table 3.1) and the diagonal Gaussian policy (SPEC section 1).
+"""Policy-mean and value MLPs (Table 3.1) and the diagonal Gaussian policy.
 
 Shapes: observations [..., obs_size]; actions [..., action_size]; `log_std` [action_size] is one
 state-independent vector (the thesis' Sigma), initialised to 0. Both networks are

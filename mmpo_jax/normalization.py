@@ -1,4 +1,4 @@
-"""Running observation normalisation and return-based reward scaling (SPEC section 7).
+"""Running observation normalisation and return-based reward scaling.
 
 Pure functions over `flax.struct` states that live in the train state (vmapped over runs,
 checkpointed). They reproduce OpenAI baselines' `VecNormalize`, which the thesis' runs used:

@@ -1,7 +1,7 @@
 """Experience collection: a `lax.scan` of vmapped policy sampling and `env.step`.
 
 Shape convention: time-major [L, N] with L = T / N steps per environment and N environments.
-Observation normalisation and reward scaling (SPEC section 7) happen here, on the fly, as baselines'
+Observation normalisation and reward scaling happen here, on the fly, as baselines'
 VecNormalize does: the running observation statistics are updated with each step's observations
 before they are normalised, and rewards are divided by the running std of the discounted return.
 Logged returns are raw rewards.

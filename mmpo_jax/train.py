@@ -15,7 +15,7 @@ The loops of an iteration are scanned here, from the library's pure step functio
 
 Running in chunks (`run` twice with n and m iterations) gives exactly the state and metrics of one
 run of n + m iterations: every key lives in the state. Metrics are a dict of float32 arrays
-[num_iterations] (SPEC section 9): env_steps, episode_return (mean raw return of the episodes that
+[num_iterations]: env_steps, episode_return (mean raw return of the episodes that
 finished in the iteration, NaN when none did), episodes, entropy, kl and kl_old_new (mean
 KL(new||old) and KL(old||new) on the batch after the update), entropy_change, nan (1 once any non-finite value appeared; from then on the run keeps its last finite
 parameters, `_freeze_if_diverged`), plus the algorithm's
@@ -111,8 +111,7 @@ def _freeze_if_diverged(diverged: jax.Array, last_finite: base.AlgoState, new: b
 
     Its `nan` flag stays set (the report excludes it), but it goes on acting with a finite policy: a
     NaN action would make MJX's solver run to its iteration limit in every step, and in a vmapped
-    sweep that slows every other run of the batch (seen on an H200: 17k -> 2.6k env steps/s per run
-    after two f-PPO alpha=5 seeds diverged on InvertedDoublePendulum).
+    sweep that slows every other run of the batch.
     """
     return jax.tree.map(lambda old, x: jnp.where(diverged, old, x), last_finite, new)
 

@@ -22,7 +22,7 @@ import optax
 
 from mmpo_jax.networks import PolicyParams
 
-# baselines' Adam epsilon (ppo2, trpo_mpi's value Adam); optax's default is 1e-8.
+# baselines' Adam epsilon (ppo2, ppo1's pposgd_simple); optax's default is 1e-8.
 ADAM_EPS = 1e-5
 
 
@@ -78,8 +78,7 @@ def adam() -> optax.GradientTransformation:
     """Adam's moment scaling alone; the traced learning rate is applied in `adam_step`.
 
     `optax.flatten` keeps the moments as one flat vector: the same elementwise arithmetic on one array
-    instead of one per parameter leaf (fewer kernels where the compiler does not fuse the leaves; with
-    the per-epoch gather of `minibatch_epochs`, an MMPO update on an H200 took 4-6% less time)."""
+    instead of one per parameter leaf (fewer kernels where the compiler does not fuse the leaves)."""
     return optax.flatten(optax.scale_by_adam(eps=ADAM_EPS))
 
 

@@ -1,4 +1,4 @@
-"""f-PPO: the alpha-divergence penalised surrogate (Chapter 4, Algorithm 2, Eq. 4.4; SPEC section 4).
+"""f-PPO: the alpha-divergence penalised surrogate (Chapter 4, Algorithm 2, Eq. 4.4).
 
 Per minibatch: theta <- Adam ascending mean[r_t A_t] - beta_f * mean[d_t], with
 d_t = f_{1-alpha}(r_t) = r_t f_alpha(1/r_t) the per-sample estimate of D_alpha(pi_old || pi_theta)

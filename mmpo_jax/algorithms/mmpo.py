@@ -1,4 +1,4 @@
-"""MMPO and MMPO+Ent (Chapter 3, Algorithm 1; SPEC section 3).
+"""MMPO and MMPO+Ent (Chapter 3, Algorithm 1).
 
 Per minibatch, in Algorithm 1's order, each with its own Adam (lr = hparams.lr, value: lr_value, both
 times the schedule's factor 1 - lr_decay * progress, `base.scheduled`):

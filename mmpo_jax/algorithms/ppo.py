@@ -1,4 +1,4 @@
-"""PPO-clip and PPO with the adaptive KL penalty (Sec. 2.3.4, Eq. 2.6; SPEC section 6).
+"""PPO-clip and PPO with the adaptive KL penalty (Sec. 2.3.4, Eq. 2.6).
 
 Both follow OpenAI baselines' ppo2 (mujoco defaults), whose code the thesis ran: one Adam (eps 1e-5)
 over the policy and a separate value network ("copy"), loss = -objective + value_coef * value loss,

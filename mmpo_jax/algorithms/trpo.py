@@ -1,4 +1,4 @@
-"""TRPO and the alpha-divergence-constrained f-TRPO (Sec. 2.3.3, 4.2.2; SPEC section 5).
+"""TRPO and the alpha-divergence-constrained f-TRPO (Sec. 2.3.3, 4.2.2).
 
 Maximise the surrogate's linearisation g.d subject to 0.5 d^T H d <= delta, H the Hessian at theta_old
 of mean[D(pi_old || pi_theta)] (`divergence="kl"`: KL; `"alpha"`: the closed-form Gaussian
