@@ -1,4 +1,4 @@
-"""f-PPO: the alpha-divergence penalised surrogate (Chapter 4, Algorithm 2, Eq. 4.4; SPEC section 4).
+"""f-PPO: the alpha-divergence penalised surrogate (Chapter 4, Algorithm 2, Eq. 4.4).
 
 Per minibatch: theta <- Adam ascending mean[r_t A_t] - beta_f * mean[d_t], with
 d_t = f_{1-alpha}(r_t) = r_t f_alpha(1/r_t) the per-sample estimate of D_alpha(pi_old || pi_theta)
@@ -16,6 +16,13 @@ import jax
 from mmpo_jax import losses
 from mmpo_jax.algorithms import base
 from mmpo_jax.networks import Networks, gaussian_log_prob
+
+
+# The hyperparameters f-PPO reads (the CLI rejects the others) and the defaults that differ from
+# `config.StaticConfig` / `config.Hyperparams` (Table A.2).
+HPARAMS = ("alpha", "beta_f", "lr", "lr_value", "lr_decay", "gamma", "lam")
+STATIC_DEFAULTS = dict(steps_per_iter=2048, epochs=10, minibatch_size=128)
+HPARAM_DEFAULTS = dict(lr=3e-4, lr_value=3e-4, gamma=0.99, lam=0.95, beta_f=2.0, lr_decay=1.0)
 
 
 class FPPOOpt(NamedTuple):
@@ -50,4 +57,4 @@ def make(static, nets: Networks) -> base.Algorithm:
         new = state.replace(policy=policy, value=value, opt=FPPOOpt(opt_pi, opt_v))
         return new, {"loss_objective": neg_obj, "divergence": info.divergence, "loss_value": l_v}
 
-    return base.Algorithm(init, base.minibatch_update(minibatch, static))
+    return base.Algorithm(init, base.batch_learner(static, minibatch))

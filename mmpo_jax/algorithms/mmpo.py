@@ -1,4 +1,4 @@
-"""MMPO and MMPO+Ent (Chapter 3, Algorithm 1; SPEC section 3).
+"""MMPO and MMPO+Ent (Chapter 3, Algorithm 1).
 
 Per minibatch, in Algorithm 1's order, each with its own Adam (lr = hparams.lr, value: lr_value, both
 times the schedule's factor 1 - lr_decay * progress, `base.scheduled`):
@@ -24,6 +24,13 @@ import jax.numpy as jnp
 from mmpo_jax import losses
 from mmpo_jax.algorithms import base
 from mmpo_jax.networks import Networks, gaussian_log_prob
+
+
+# The hyperparameters MMPO and MMPO+Ent read (the CLI rejects the others) and the defaults that
+# differ from `config.StaticConfig` / `config.Hyperparams` (Table A.1).
+HPARAMS = ("eps", "beta", "lr", "lr_value", "lr_decay", "kl_direction", "gamma", "lam")
+STATIC_DEFAULTS = dict(steps_per_iter=2048, epochs=10, minibatch_size=64)
+HPARAM_DEFAULTS = dict(lr=3e-4, lr_value=3e-4, gamma=0.99, lam=0.95, lr_decay=1.0, kl_direction=0.0)
 
 
 class MMPOOpt(NamedTuple):
@@ -78,4 +85,4 @@ def make(static, nets: Networks) -> base.Algorithm:
                 "ent_ramp_active": ent_info.active.astype(jnp.float32)}
         return new, info
 
-    return base.Algorithm(init, base.minibatch_update(minibatch, static))
+    return base.Algorithm(init, base.batch_learner(static, minibatch))
