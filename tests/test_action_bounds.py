@@ -1,7 +1,6 @@
 """StaticConfig.action_bounds: "clip" (the env gets clip(a, -1, 1)) vs "simulator" (the env gets the
 raw sample; the simulator clamps the controls, the control cost sees the raw action, as gym -v2)."""
 
-import warnings
 
 import jax
 import jax.numpy as jnp
@@ -14,34 +13,28 @@ from mmpo_jax.networks import make_networks
 from mmpo_jax.train import make_trainer
 
 
-def test_every_thesis_task_clamps_its_controls_to_the_policy_bounds():
+@pytest.mark.slow
+@pytest.mark.parametrize("name", envs.NAMES)
+def test_every_thesis_task_clamps_its_controls_to_the_policy_bounds(mjx, name):
     """The "simulator" mode relies on MJX clamping ctrl to ctrlrange: every actuator of the seven
     tasks is ctrllimited with range [-1, 1] (InvertedPendulum: brax maps [-1, 1] affinely onto its
     range), so the physics of a raw action equals the physics of clip(a, -1, 1)."""
-    for name in envs.NAMES:
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore")
-            sys = envs.make(name).brax_env.sys
-        assert np.all(np.asarray(sys.actuator_ctrllimited)), name
-        if name != "inverted_pendulum":
-            np.testing.assert_array_equal(np.asarray(sys.actuator_ctrlrange),
-                                          np.tile([-1.0, 1.0], (sys.nu, 1)), err_msg=name)
+    sys = mjx.env(name).brax_env.sys
+    assert np.all(np.asarray(sys.actuator_ctrllimited)), name
+    if name != "inverted_pendulum":
+        np.testing.assert_array_equal(np.asarray(sys.actuator_ctrlrange),
+                                      np.tile([-1.0, 1.0], (sys.nu, 1)), err_msg=name)
 
 
-def test_reacher_raw_action_same_physics_costlier_reward():
-    env = envs.make("reacher", episode_length=50)
-    keys = jax.random.split(jax.random.PRNGKey(0), 3)
-    a = jnp.asarray(np.random.default_rng(0).uniform(-3, 3, (10, 3, 2)), jnp.float32)
-
-    def run(actions):
-        def body(s, x):
-            s, r = jax.vmap(env.step)(s, x)
-            return s, (r.reward, s.inner.pipeline_state.q)
-        return jax.lax.scan(body, jax.vmap(env.reset)(keys), actions)[1]
-
-    run = jax.jit(run)
-    r_raw, q_raw = run(a)
-    r_clip, q_clip = run(jnp.clip(a, -1, 1))
+@pytest.mark.slow
+@pytest.mark.xdist_group("mjx-reacher")
+def test_reacher_raw_action_same_physics_costlier_reward(mjx):
+    """200 steps of 4 envs (conftest's compiled reacher rollout, shared with tests/test_envs.py)."""
+    keys = jax.random.split(jax.random.PRNGKey(0), 4)
+    a = np.random.default_rng(0).uniform(-3, 3, (200, 4, 2)).astype(np.float32)
+    raw = mjx.rollout("reacher", keys, a, episode_length=50)
+    clip = mjx.rollout("reacher", keys, np.clip(a, -1, 1), episode_length=50)
+    r_raw, q_raw, r_clip, q_clip = raw.reward, raw.q, clip.reward, clip.q
     np.testing.assert_allclose(q_raw, q_clip, atol=1e-5)  # MJX clamps ctrl to ctrlrange
     extra = np.sum(np.square(a), -1) - np.sum(np.square(np.clip(a, -1, 1)), -1)  # brax: -|a|^2
     np.testing.assert_allclose(r_clip - r_raw, extra, rtol=1e-4, atol=1e-4)

@@ -34,13 +34,14 @@ def test_runtime_zero_is_zero_and_traced():
     assert "xor" in jaxpr and "lt" in jaxpr
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("algo", ["mmpo", "ppo", "trpo"])
 def test_training_is_bit_identical_with_and_without(algo, monkeypatch):
     """Each algorithm's minibatch loops, the rollout and the iteration metrics go through `opaque`;
     switching it off (MMPO_JAX_OPAQUE_COPIES=0, read at trace time) gives the same bits."""
     hp = config.default_hparams(algo).as_arrays()
     key = jax.random.PRNGKey(5)
-    static = toy_static(algo, total_steps=2 * 256)
+    static = toy_static(algo)  # the program tests/test_train.py compiles too (shared compilation cache)
     jaxpr_on = str(jax.make_jaxpr(make_train(static))(hp, key))
     state_on, on = jax.jit(make_train(static))(hp, key)
     monkeypatch.setenv(device_loops.OPT_OUT, "0")

@@ -1,13 +1,12 @@
 """Tests for mmpo_jax.envs (CPU).
 
-MJX compiles take ~15-40 s per task on a 2-core CPU, so each task is compiled ONCE: a jitted
-`rollout(keys [N, 2], actions [T, N, A])` that resets N envs and scans T vmapped steps. Actions are
-an input, so random, periodic and constant action patterns reuse the same executable.
+MJX compiles take ~15-40 s per task on a 2-core CPU, so each task is compiled ONCE per test run:
+conftest's session fixture `mjx` holds a jitted `rollout(keys [N, 2], actions [T, N, A])` that
+resets N envs and scans T vmapped steps. Actions are an input, so random, periodic and constant
+action patterns (and other files' tests of the same task) reuse the same executable.
 """
 
-import functools
 import warnings
-from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -27,50 +26,15 @@ SIZES = {
     "walker2d": (17, 6),
     "point_mass": (2, 2),
 }
-# Short limits for the tests (20 steps); reacher and the toy keep their default (50).
-TEST_LIMIT = {"reacher": None, "point_mass": None}
+# Short limits for the tests (20 steps); reacher and the toy keep their default (50), spelt out so
+# that other files' tests of these tasks (same make arguments) share the compiled rollout.
+TEST_LIMIT = {"reacher": 50, "point_mass": 50}
 N_ENVS, T_STEPS = 4, 200
 
 
-class Rollout(NamedTuple):
-    init_obs: np.ndarray  # [N, obs]
-    init_steps: np.ndarray  # [N]
-    init_q: np.ndarray  # [N, nq] (MJX tasks) or [N, 2]
-    init_qd: np.ndarray
-    reward: np.ndarray  # [T, N]
-    terminated: np.ndarray
-    truncated: np.ndarray
-    final_obs: np.ndarray  # [T, N, obs]
-    obs: np.ndarray  # [T, N, obs] state.obs after each step
-    steps: np.ndarray  # [T, N] state.steps after each step
-    q: np.ndarray  # [T, N, nq] inner q after each step (reset one where done)
-
-
-def _qs(inner):
-    if isinstance(inner, envs.PointMassState):
-        return inner.pos, jnp.zeros_like(inner.pos)
-    return inner.pipeline_state.q, inner.pipeline_state.qd
-
-
-def _rollout(env, keys, actions):
-    state = jax.vmap(env.reset)(keys)
-
-    def body(s, a):
-        s, r = jax.vmap(env.step)(s, a)
-        return s, (r, s.obs, s.steps, _qs(s.inner)[0])
-
-    _, (res, obs, steps, q) = jax.lax.scan(body, state, actions)
-    q0, qd0 = _qs(state.inner)
-    return (state.obs, state.steps, q0, qd0, res.reward, res.terminated, res.truncated,
-            res.final_obs, obs, steps, q)
-
-
-@functools.lru_cache(maxsize=None)
-def built(name):
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore")
-        env = envs.make(name, episode_length=TEST_LIMIT.get(name, 20))
-    return env, jax.jit(functools.partial(_rollout, env))
+def built(mjx, name):
+    """The task at the tests' time limit (TEST_LIMIT) and its compiled rollout (conftest's `mjx`)."""
+    return mjx.env(name, episode_length=TEST_LIMIT.get(name, 20))
 
 
 def pattern_actions(name, env, rng):
@@ -85,28 +49,34 @@ def pattern_actions(name, env, rng):
     return np.zeros((T_STEPS, N_ENVS, env.action_size))
 
 
-@functools.lru_cache(maxsize=None)
-def rollout(name, kind, seed=0):
-    env, fn = built(name)
-    rng = np.random.default_rng(seed)
-    if kind == "random":
-        actions = rng.uniform(-1, 1, (T_STEPS, N_ENVS, env.action_size))
-    else:
-        actions = pattern_actions(name, env, rng)
-    keys = jax.random.split(jax.random.PRNGKey(seed), N_ENVS)
-    out = fn(keys, jnp.asarray(actions, jnp.float32))
-    return Rollout(*[np.asarray(x) for x in out]), np.asarray(actions, np.float32)
+_ROLLOUTS = {}
 
 
-ALL = envs.NAMES + envs.TOY_NAMES
+def rollout(mjx, name, kind, seed=0):
+    """N_ENVS envs for T_STEPS steps of random or patterned actions (computed once per process)."""
+    if (name, kind, seed) not in _ROLLOUTS:
+        env = built(mjx, name)
+        rng = np.random.default_rng(seed)
+        if kind == "random":
+            actions = rng.uniform(-1, 1, (T_STEPS, N_ENVS, env.action_size))
+        else:
+            actions = pattern_actions(name, env, rng)
+        actions = np.asarray(actions, np.float32)
+        keys = jax.random.split(jax.random.PRNGKey(seed), N_ENVS)
+        r = mjx.rollout(name, keys, actions, episode_length=TEST_LIMIT.get(name, 20))
+        _ROLLOUTS[name, kind, seed] = r, actions
+    return _ROLLOUTS[name, kind, seed]
 
 
-@pytest.mark.slow
+# the MJX tasks compile their rollout (slow); the toy does not
+ALL = [pytest.param(n, marks=pytest.mark.slow) for n in envs.NAMES] + list(envs.TOY_NAMES)
+
+
 @pytest.mark.parametrize("name", ALL)
-def test_steps_finite_with_documented_sizes(name):
-    env, _ = built(name)
+def test_steps_finite_with_documented_sizes(mjx, name):
+    env = built(mjx, name)
     assert (env.observation_size, env.action_size) == SIZES[name]
-    r, _ = rollout(name, "random")
+    r, _ = rollout(mjx, name, "random")
     assert r.obs.shape == (T_STEPS, N_ENVS, SIZES[name][0])
     for x in (r.init_obs, r.reward, r.final_obs, r.obs, r.q):
         assert np.all(np.isfinite(x)), name
@@ -114,24 +84,22 @@ def test_steps_finite_with_documented_sizes(name):
     assert np.all(r.init_steps == 0)
 
 
-@pytest.mark.slow
 @pytest.mark.parametrize("name", ALL)
-def test_resets_with_different_keys_differ(name):
-    r, _ = rollout(name, "random")
+def test_resets_with_different_keys_differ(mjx, name):
+    r, _ = rollout(mjx, name, "random")
     for i in range(N_ENVS):
         for j in range(i + 1, N_ENVS):
             assert not np.allclose(r.init_obs[i], r.init_obs[j])
 
 
-@pytest.mark.slow
 @pytest.mark.parametrize("name", ALL)
-def test_time_limit_and_auto_reset(name):
-    env, _ = built(name)
+def test_time_limit_and_auto_reset(mjx, name):
+    env = built(mjx, name)
     limit = env.episode_length
     assert limit == (50 if name in ("reacher", "point_mass") else TEST_LIMIT.get(name, 20))
     n_trunc = 0
     for kind in ("random", "pattern"):
-        r, _ = rollout(name, kind)
+        r, _ = rollout(mjx, name, kind)
         done = r.terminated | r.truncated
         assert not np.any(r.terminated & r.truncated)
         prev_steps = np.concatenate([r.init_steps[None], r.steps[:-1]], 0)
@@ -151,21 +119,20 @@ def test_time_limit_and_auto_reset(name):
     assert n_trunc > 0
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("name", envs.NAMES)
-def test_default_episode_limits(name):
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore")
-        env = envs.make(name)
+def test_default_episode_limits(mjx, name):
+    env = mjx.env(name)
     assert env.episode_length == (50 if name == "reacher" else 1000)
     assert env.name == name
 
 
 @pytest.mark.slow
 @pytest.mark.parametrize("name", ["hopper", "walker2d"])
-def test_falling_terminates(name):
+def test_falling_terminates(mjx, name):
     n_term = 0
     for kind in ("random", "pattern"):
-        r, _ = rollout(name, kind)
+        r, _ = rollout(mjx, name, kind)
         assert not np.any(r.terminated & r.truncated)
         n_term += int(r.terminated.sum())
         # fallen: the final (pre-reset) state is unhealthy; the reset state is upright again
@@ -175,20 +142,22 @@ def test_falling_terminates(name):
 
 
 @pytest.mark.slow
-def test_swimmer_travelling_wave_moves_forward():
-    r, _ = rollout("swimmer", "pattern")
+@pytest.mark.xdist_group("mjx-swimmer")
+def test_swimmer_travelling_wave_moves_forward(mjx):
+    r, _ = rollout(mjx, "swimmer", "pattern")
     x_vel = r.final_obs[..., 3]  # qvel[0]: slider1 (x) velocity
     assert np.all(x_vel.mean(0) > 0.02), x_vel.mean(0)
     assert r.reward.mean() > 0.02
 
 
 @pytest.mark.slow
-def test_swimmer_mjx_matches_mujoco_c():
+@pytest.mark.xdist_group("mjx-swimmer")
+def test_swimmer_mjx_matches_mujoco_c(mjx):
     """The MJX fluid model (density 4000, viscosity 0.1) follows MuJoCo's C implementation."""
     import mujoco
 
-    env, _ = built("swimmer")
-    r, actions = rollout("swimmer", "pattern")
+    env = built(mjx, "swimmer")
+    r, actions = rollout(mjx, "swimmer", "pattern")
     m = env.sys.mj_model
     d = mujoco.MjData(m)
     d.qpos[:], d.qvel[:] = r.init_q[0], r.init_qd[0]
@@ -206,6 +175,7 @@ def test_unknown_name_lists_names():
         assert name in str(err.value)
 
 
+@pytest.mark.slow
 def test_solver_options_passthrough():
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
@@ -221,6 +191,7 @@ def test_solver_options_passthrough():
         envs.make("point_mass", ls_iterations=4)
 
 
+@pytest.mark.slow
 def test_default_solver_iteration_caps():
     """envs.DEFAULT_SOLVER_ITERATIONS caps IP at 1, Reacher at 2 and Swimmer at 3 (brax: 100, 100, 8);
     None keeps brax's; a bad value is refused naming it and the choices."""
@@ -236,6 +207,7 @@ def test_default_solver_iteration_caps():
             envs.make("reacher", solver_iterations=0)
 
 
+@pytest.mark.slow
 def test_static_solver_iterations_reach_the_trained_env_and_the_checkpoint_identity():
     """StaticConfig.solver_iterations (sweep key solver_iterations=K) caps MJX's solver of the env
     that make_trainer builds; None keeps brax's value and the identity of older checkpoints."""
@@ -255,23 +227,21 @@ def test_static_solver_iterations_reach_the_trained_env_and_the_checkpoint_ident
 
 
 @pytest.mark.slow
-def test_default_line_search_keeps_the_task():
+@pytest.mark.xdist_group("mjx-hopper")
+def test_default_line_search_keeps_the_task(mjx):
     """ls_iterations=8 (our default) vs brax's 50: the same 200 random actions from the same keys
     give the same hopper trajectory (contacts, falls, auto-resets) and the same rewards."""
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore")
-        brax_own = envs.make("hopper", episode_length=TEST_LIMIT.get("hopper", 20), ls_iterations=None)
-    ours, actions = rollout("hopper", "random")
+    ours, actions = rollout(mjx, "hopper", "random")
     keys = jax.random.split(jax.random.PRNGKey(0), N_ENVS)
-    ref = Rollout(*[np.asarray(x) for x in jax.jit(functools.partial(_rollout, brax_own))(keys, actions)])
+    ref = mjx.rollout("hopper", keys, actions, episode_length=TEST_LIMIT.get("hopper", 20), ls_iterations=None)
     np.testing.assert_allclose(ours.q, ref.q, atol=1e-4)
     np.testing.assert_allclose(ours.reward, ref.reward, atol=1e-3)
     np.testing.assert_array_equal(ours.terminated, ref.terminated)
     assert ours.terminated.any()  # the comparison covers falls and resets
 
 
-def test_point_mass_exact_dynamics():
-    r, actions = rollout("point_mass", "random")
+def test_point_mass_exact_dynamics(mjx):
+    r, actions = rollout(mjx, "point_mass", "random")
     prev = np.concatenate([r.init_obs[None], r.obs[:-1]], 0)
     np.testing.assert_allclose(r.final_obs, prev + 0.1 * actions, atol=1e-6)
     dist = np.linalg.norm(r.final_obs, axis=-1)
@@ -295,7 +265,7 @@ def test_point_mass_optional_termination_and_jit_vmap():
     assert any_term.all()
 
 
-@pytest.mark.parametrize("name", ["point_mass", "inverted_pendulum"])
+@pytest.mark.parametrize("name", ["point_mass", pytest.param("inverted_pendulum", marks=pytest.mark.slow)])
 def test_batched_step_flattens_outer_vmaps_without_changing_a_bit(name):
     """envs.batched_step under vmap steps one flat [R * N] batch: every output equals nested
     vmap(vmap(env.step)) exactly, with batched or shared (unbatched) actions and two outer vmaps."""

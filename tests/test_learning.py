@@ -1,7 +1,10 @@
 """Learning tests with real thresholds, and the algorithms' defining properties.
 
-Cheap enough for CI: every algorithm on the pure-JAX point_mass task, MMPO (and the properties) on
-MJX inverted_pendulum with a reduced budget.
+Every algorithm learns the pure-JAX point_mass task, and the properties (MMPO's KL bound, TRPO's
+divergence bound on accepted steps, MMPO+Ent's entropy rate) are checked on those same toy runs:
+one compiled program per algorithm, swept values (eps, beta) reuse it. On MJX inverted_pendulum
+(slow: compiles the MJX training program), MMPO learns within its KL bound and f-PPO trains with
+one environment.
 """
 
 import functools
@@ -18,21 +21,24 @@ from mmpo_jax.train import make_train
 TOY_STEPS = 40 * 512
 
 
-def _train(static, hp, seed=0):
-    return jax.jit(make_train(static))(hp.as_arrays(), jax.random.PRNGKey(seed))
+@functools.lru_cache(maxsize=None)
+def _toy_train(algo):
+    static = config.default_static(algo, "point_mass", num_envs=16, steps_per_iter=512, minibatch_size=64,
+                                   epochs=4, total_steps=TOY_STEPS, value_minibatch=64)
+    return static, jax.jit(make_train(static))
 
 
-def _toy(algo, **kw):
-    base = dict(num_envs=16, steps_per_iter=512, minibatch_size=64, epochs=4, total_steps=TOY_STEPS,
-                value_minibatch=64)
-    base.update(kw)
-    return config.default_static(algo, "point_mass", **base)
+@functools.lru_cache(maxsize=None)
+def _toy_run(algo, **hp_kw):
+    static, train = _toy_train(algo)
+    hp = config.default_hparams(algo, **hp_kw)
+    return static, hp, train(hp.as_arrays(), jax.random.PRNGKey(0))
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("algo", ALGOS)
 def test_every_algorithm_improves_on_point_mass(algo):
-    static = _toy(algo)
-    state, m = _train(static, config.default_hparams(algo))
+    static, _, (state, m) = _toy_run(algo)
     ret = np.asarray(m["episode_return"])
     first, last = np.nanmean(ret[:3]), np.nanmean(ret[-3:])
     # the return is negative (distance cost); learning must close at least half of the gap to 0
@@ -45,20 +51,50 @@ def test_every_algorithm_improves_on_point_mass(algo):
     assert float(ev["mean_action_return"]) > float(rnd) + 0.5 * abs(float(rnd)), (algo, ev, rnd)
 
 
+@pytest.mark.slow
+def test_mmpo_keeps_its_kl_bound_on_point_mass():
+    _, hp, (_, m) = _toy_run("mmpo")
+    assert float(hp.eps) == 0.015
+    kl = np.asarray(m["kl"])
+    share = np.mean(kl <= 1.5 * 0.015)
+    assert share >= 0.9, (share, kl)
+
+
+@pytest.mark.slow
+def test_trpo_accepted_steps_satisfy_the_divergence_bound():
+    _, hp, (_, m) = _toy_run("trpo", delta=0.01)
+    assert float(m["nan"][-1]) == 0.0
+    accepted = np.asarray(m["step_accepted"]) > 0
+    assert accepted.mean() > 0.5
+    kl = np.asarray(m["kl"])[accepted]
+    assert np.all(kl <= 1.5 * 0.01 + 1e-6), kl
+    assert np.all(np.asarray(m["divergence"])[accepted] <= 1.5 * 0.01 + 1e-6)
+
+
+@pytest.mark.slow
+def test_mmpo_ent_lowers_entropy_at_least_at_rate_beta():
+    beta = -0.01
+    _, _, (_, m) = _toy_run("mmpo", eps=0.02, beta=beta)
+    active = np.asarray(m["ent_ramp_active"]) > 0
+    assert active.mean() > 0.5
+    change = np.asarray(m["entropy_change"])[active]
+    # the ramp drives mean[H_new - H_old] down to beta within each iteration; allow 20% slack
+    assert np.mean(change) <= 0.8 * beta, change
+    assert np.all(change <= 0.0), change
+    _, _, (_, m_plain) = _toy_run("mmpo", eps=0.02)
+    assert np.asarray(m["entropy"])[-1] < np.asarray(m_plain["entropy"])[-1]
+
+
 @functools.lru_cache(maxsize=None)
 def _pendulum_train(algo, num_envs=16, iterations=25, steps_per_iter=1024):
-    """One compiled program per (algorithm, shape); swept values (eps, beta) reuse it."""
+    """One compiled program per (algorithm, shape)."""
     static = config.default_static(algo, "inverted_pendulum", num_envs=num_envs, steps_per_iter=steps_per_iter,
                                    minibatch_size=64, epochs=5, total_steps=iterations * steps_per_iter,
                                    value_minibatch=64)
     return jax.jit(make_train(static))
 
 
-def _pendulum_run(algo, **hp_kw):
-    hp = config.default_hparams(algo, **hp_kw)
-    return None, hp, _pendulum_train(algo)(hp.as_arrays(), jax.random.PRNGKey(0))
-
-
+@pytest.mark.slow
 @pytest.mark.parametrize("algo", ["fppo"])  # ppo / ppo_kl share its loop; each learns point_mass above
 def test_other_algorithms_run_on_mjx_pendulum_with_one_env(algo):
     state, m = _pendulum_train(algo, num_envs=1, iterations=3, steps_per_iter=256)(
@@ -69,34 +105,13 @@ def test_other_algorithms_run_on_mjx_pendulum_with_one_env(algo):
     assert np.nansum(np.asarray(m["episodes"])) > 0
 
 
+@pytest.mark.slow
 def test_mmpo_learns_inverted_pendulum_and_keeps_kl_bound():
-    static, hp, (state, m) = _pendulum_run("mmpo", eps=0.015)
+    hp = config.default_hparams("mmpo", eps=0.015)
+    state, m = _pendulum_train("mmpo")(hp.as_arrays(), jax.random.PRNGKey(0))
     assert float(m["nan"][-1]) == 0.0
     ret = np.asarray(m["episode_return"])
     assert np.nanmean(ret[-3:]) > 3 * np.nanmean(ret[:2]), ret
     kl = np.asarray(m["kl"])
     share = np.mean(kl <= 1.5 * 0.015)
     assert share >= 0.9, (share, kl)
-
-
-def test_trpo_accepted_steps_satisfy_the_divergence_bound():
-    static, hp, (state, m) = _pendulum_run("trpo", delta=0.01)
-    assert float(m["nan"][-1]) == 0.0
-    accepted = np.asarray(m["step_accepted"]) > 0
-    assert accepted.mean() > 0.5
-    kl = np.asarray(m["kl"])[accepted]
-    assert np.all(kl <= 1.5 * 0.01 + 1e-6), kl
-    assert np.all(np.asarray(m["divergence"])[accepted] <= 1.5 * 0.01 + 1e-6)
-
-
-def test_mmpo_ent_lowers_entropy_at_least_at_rate_beta():
-    beta = -0.01
-    static, hp, (state, m) = _pendulum_run("mmpo", eps=0.02, beta=beta)
-    active = np.asarray(m["ent_ramp_active"]) > 0
-    assert active.mean() > 0.5
-    change = np.asarray(m["entropy_change"])[active]
-    # the ramp drives mean[H_new - H_old] down to beta within each iteration; allow 20% slack
-    assert np.mean(change) <= 0.8 * beta, change
-    assert np.all(change <= 0.0), change
-    _, _, (_, m_plain) = _pendulum_run("mmpo", eps=0.02)
-    assert np.asarray(m["entropy"])[-1] < np.asarray(m_plain["entropy"])[-1]

@@ -176,6 +176,7 @@ def _compare(a, b, exact):
     return worst
 
 
+@pytest.mark.slow
 def test_the_runs_axis_is_really_split(child):
     _, facts = child
     assert facts["devices"] == 4
@@ -188,6 +189,7 @@ def test_the_runs_axis_is_really_split(child):
     assert "not cleanly split" not in "".join(facts["logs"].values())
 
 
+@pytest.mark.slow
 def test_sharded_sweep_equals_unsharded(child):
     out, facts = child
     worst = _compare(out / "shard", out / "ref", exact=False)
@@ -197,6 +199,7 @@ def test_sharded_sweep_equals_unsharded(child):
     assert json.load(open(out / "ref" / "results.json"))["groups"][0]["timing"]["devices"] == 1
 
 
+@pytest.mark.slow
 def test_sharded_resume_equals_uninterrupted(child):
     out, facts = child
     assert "resumed from checkpoint at iteration 2/4" in facts["logs"]["resume"]
@@ -205,6 +208,7 @@ def test_sharded_resume_equals_uninterrupted(child):
     assert facts["checkpoint_shape"][:2] == [2, 3]
 
 
+@pytest.mark.slow
 def test_two_simulated_hosts_merge_to_the_whole_sweep(child):
     out, facts = child
     logs = facts["logs"]

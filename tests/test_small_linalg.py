@@ -86,14 +86,16 @@ def _primitives(jaxpr) -> collections.Counter:
     return count
 
 
-def test_unrolled_env_keeps_the_task_and_drops_the_library_calls():
-    """InvertedPendulum, 200 random actions from the same keys: the unrolled factorisation gives the
-    same trajectory within 1e-4 (same rewards, terminations and resets), and its step holds no
+@pytest.mark.slow
+@pytest.mark.xdist_group("mjx-inverted_pendulum")
+def test_unrolled_env_keeps_the_task_and_drops_the_library_calls(mjx):
+    """InvertedPendulum, 200 random actions from the same keys (20-step episodes, as in
+    tests/test_envs.py, whose compiled unrolled rollout this shares): the unrolled factorisation gives
+    the same trajectory within 1e-4 (same rewards, terminations and resets), and its step holds no
     cholesky / triangular_solve primitive (the jax one holds 7 / 14: step, auto-reset, solver)."""
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore")
-        ref_env = envs.make("inverted_pendulum", cholesky="jax")
-        env = envs.make("inverted_pendulum", cholesky="unrolled")
+    ref_env = mjx.env("inverted_pendulum", episode_length=20, cholesky="jax")
+    env = mjx.env("inverted_pendulum", episode_length=20)
+    assert env.cholesky == "unrolled"
     state = jax.jit(env.reset)(jax.random.PRNGKey(0))
     prims = {e.cholesky: _primitives(jax.make_jaxpr(e.step)(state, jnp.zeros(1))) for e in (ref_env, env)}
     assert prims["jax"]["cholesky"] > 0 and prims["jax"]["triangular_solve"] > 0
@@ -101,18 +103,12 @@ def test_unrolled_env_keeps_the_task_and_drops_the_library_calls():
 
     keys = jax.random.split(jax.random.PRNGKey(0), 4)
     actions = jax.random.uniform(jax.random.PRNGKey(1), (200, 4, 1), minval=-1.0, maxval=1.0)
-
-    def roll(e):
-        def body(s, a):
-            s, r = jax.vmap(e.step)(s, a)
-            return s, (s.inner.pipeline_state.q, r.reward, r.terminated)
-        return jax.jit(lambda k, a: jax.lax.scan(body, jax.vmap(e.reset)(k), a)[1])(keys, actions)
-
-    (q, rew, term), (q_ref, rew_ref, term_ref) = roll(env), roll(ref_env)
-    np.testing.assert_allclose(q, q_ref, atol=1e-4)
-    np.testing.assert_allclose(rew, rew_ref, atol=1e-4)
-    np.testing.assert_array_equal(term, term_ref)
-    assert bool(jnp.any(term))  # falls and resets are covered
+    r = mjx.rollout("inverted_pendulum", keys, actions, episode_length=20)
+    ref = mjx.rollout("inverted_pendulum", keys, actions, episode_length=20, cholesky="jax")
+    np.testing.assert_allclose(r.q, ref.q, atol=1e-4)
+    np.testing.assert_allclose(r.reward, ref.reward, atol=1e-4)
+    np.testing.assert_array_equal(r.terminated, ref.terminated)
+    assert r.terminated.any()  # falls and resets are covered
 
 
 def test_make_rejects_an_unknown_cholesky_and_reads_the_environment(monkeypatch):
@@ -123,6 +119,7 @@ def test_make_rejects_an_unknown_cholesky_and_reads_the_environment(monkeypatch)
         envs.make("point_mass")
 
 
+@pytest.mark.slow
 def test_the_default_cholesky_is_per_task_and_the_environment_overrides_it(monkeypatch):
     monkeypatch.delenv(envs.CHOLESKY_ENV_VAR, raising=False)
     assert set(envs.DEFAULT_CHOLESKY) == set(envs.NAMES) | set(envs.TOY_NAMES)

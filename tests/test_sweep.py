@@ -15,19 +15,8 @@ from experiments.files import load_npz
 # orbax's background threads may outlive a closed asyncio loop at interpreter exit; harmless
 pytestmark = pytest.mark.filterwarnings("ignore::pytest.PytestUnraisableExceptionWarning")
 
-@pytest.fixture(autouse=True, scope="module")
-def _compilation_cache(tmp_path_factory):
-    """Reuse compiled programs between the sweeps of this module (each builds a fresh trainer)."""
-    import jax
-    names = ("jax_compilation_cache_dir", "jax_persistent_cache_min_compile_time_secs",
-             "jax_persistent_cache_min_entry_size_bytes")
-    old = {n: getattr(jax.config, n) for n in names}
-    jax.config.update("jax_compilation_cache_dir", str(tmp_path_factory.mktemp("jax_cache")))
-    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
-    jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
-    yield
-    for n, v in old.items():
-        jax.config.update(n, v)
+# compiled programs are reused between this module's sweeps (each builds a fresh trainer) through
+# conftest's session compilation cache
 
 
 # a tiny MMPO problem on the toy task: 4 iterations of 128 steps, 2 epochs of 4 minibatches
@@ -141,6 +130,7 @@ def _run(tmp_path, name, extra=(), env=None, monkeypatch=None):
     return out, code
 
 
+@pytest.mark.slow
 def test_tiny_sweep_files_report_resume_and_nan(tmp_path, monkeypatch, capsys):
     # a two-point f-PPO grid: alpha=5 with lr=0.99 really diverges (NaN in the first iteration on the
     # toy task); the other point must keep its results
@@ -199,6 +189,7 @@ def test_tiny_sweep_files_report_resume_and_nan(tmp_path, monkeypatch, capsys):
     assert _listing(part) == before
 
 
+@pytest.mark.slow
 def test_corrupt_checkpoint_exit_2(tmp_path, monkeypatch, capsys):
     monkeypatch.setenv("MMPO_SWEEP_STOP_AFTER_CHUNKS", "1")
     out, code = _run(tmp_path, "run", ["seeds=1"][:0])
@@ -222,6 +213,7 @@ def test_corrupt_checkpoint_exit_2(tmp_path, monkeypatch, capsys):
     assert e.value.code == 2
 
 
+@pytest.mark.slow
 def test_checkpoints_name_the_cholesky_choice_and_refuse_another(tmp_path):
     import warnings
 

@@ -32,6 +32,7 @@ def assert_metrics_close(a, b, keys=COMPARED):
             np.testing.assert_allclose(np.asarray(a[k]), np.asarray(b[k]), rtol=RTOL, atol=ATOL, err_msg=k)
 
 
+@pytest.mark.slow
 def test_vmap_over_seeds_equals_separate_runs():
     static = toy_static()
     train = jax.jit(make_train(static))
@@ -46,6 +47,7 @@ def test_vmap_over_seeds_equals_separate_runs():
         batched["loss_value"][0], batched["loss_value"][1])
 
 
+@pytest.mark.slow
 def test_vmap_over_grid_equals_separate_runs_and_compiles_once():
     static = toy_static()
     traces = []
@@ -71,6 +73,7 @@ def test_vmap_over_grid_equals_separate_runs_and_compiles_once():
     assert not np.allclose(grid["kl"][0], grid["kl"][1])
 
 
+@pytest.mark.slow
 def test_chunked_run_equals_one_run():
     # one environment: rollout length 256 (the other tests use 8 envs of 32 steps)
     static = toy_static(num_envs=1, total_steps=4 * 256)
@@ -102,6 +105,7 @@ def test_invalid_static_config_is_rejected():
         config.default_hparams("mmpo", eps=-1)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("algo", ["mmpo", "ppo", "trpo"])
 def test_learner_unroll_keeps_the_arithmetic(algo):
     """StaticConfig.learner_unroll (the minibatch scan's unroll, a GPU lever) trains the same run."""
@@ -115,6 +119,7 @@ def test_learner_unroll_keeps_the_arithmetic(algo):
         toy_static(algo, learner_unroll=0)
 
 
+@pytest.mark.slow
 def test_diverged_run_keeps_its_last_finite_parameters():
     """A run that goes NaN (f-PPO alpha=5 at lr=0.99 on the toy task) stays flagged but is frozen at
     the last finite parameters and optimizer states, so it keeps acting with finite actions."""

@@ -260,6 +260,7 @@ def test_trust_region_update_on_tiny_policy_respects_bound():
         assert float(info.improvement) > 0 and np.isfinite(float(info.cg_residual))
 
 
+@pytest.mark.slow
 def test_trust_region_update_alpha_divergence_and_vmap_over_delta():
     p_old, surrogate = P_OLD, SURROGATE
     mean_old, ls_old = policy(p_old, OBS)
