@@ -21,7 +21,7 @@ class SurrogateInfo(NamedTuple):
 
 
 class KLConstraintInfo(NamedTuple):
-    kl: chex.Array  # mean_t KL(new || old)
+    kl: chex.Array  # mean_t KL in the ramp's direction
     active: chex.Array  # 1.0 where the ramp is active (kl > eps), else 0.0
 
 
@@ -78,14 +78,18 @@ def _check_policy_shapes(mean_new, log_std_new, mean_old, log_std_old):
     chex.assert_equal_shape_suffix([mean_new, log_std_new, log_std_old], 1)
 
 
-def mmpo_kl_loss(mean_new, log_std_new, mean_old, log_std_old, eps):
+def mmpo_kl_loss(mean_new, log_std_new, mean_old, log_std_old, eps, direction=0.0):
     """Eq. 3.7: ``L_KL = max(mean_t KL(pi_theta(.|s_t) || pi_old(.|s_t)) - eps, 0)``.
 
+    ``direction`` (a 0/1 selector, may be traced): 0 bounds KL(pi_theta || pi_old) as Eq. 3.7 writes
+    it, 1 bounds KL(pi_old || pi_theta), the direction the thesis' code base computed.
     Gradient exactly 0 while the constraint holds (mean KL <= eps), the KL's gradient otherwise.
-    Shapes: means [B, A], log_stds [A] or [B, A]; eps scalar.
+    Shapes: means [B, A], log_stds [A] or [B, A]; eps, direction scalars.
     """
     _check_policy_shapes(mean_new, log_std_new, mean_old, log_std_old)
-    kl = jnp.mean(divergences.gaussian_kl(mean_new, log_std_new, mean_old, log_std_old))
+    kl_new_old = jnp.mean(divergences.gaussian_kl(mean_new, log_std_new, mean_old, log_std_old))
+    kl_old_new = jnp.mean(divergences.gaussian_kl(mean_old, log_std_old, mean_new, log_std_new))
+    kl = jnp.where(jnp.asarray(direction) > 0.5, kl_old_new, kl_new_old)
     excess = kl - eps
     return ramp(excess), KLConstraintInfo(kl=kl, active=(excess > 0).astype(kl.dtype))
 
@@ -120,6 +124,20 @@ def value_loss(values, returns):
     return mse, ValueInfo(mse=mse, explained_variance=ev)
 
 
+def clipped_value_loss(values, value_old, returns, clip):
+    """OpenAI baselines ppo2's clipped value loss
+    ``0.5 * mean_t max((V(s_t) - R_t)^2, (V_old(s_t) + clip(V(s_t) - V_old(s_t), -c, c) - R_t)^2)``.
+
+    values, value_old, returns [B]; clip: scalar c (may be traced) -> scalar, ValueInfo of the
+    unclipped error (mse = mean (V - R)^2, explained variance of R by V).
+    """
+    chex.assert_rank([values, value_old, returns], 1)
+    chex.assert_equal_shape([values, value_old, returns])
+    v_clipped = value_old + jnp.clip(values - value_old, -clip, clip)
+    loss = 0.5 * jnp.mean(jnp.maximum(jnp.square(values - returns), jnp.square(v_clipped - returns)))
+    return loss, value_loss(values, returns)[1]
+
+
 def ppo_clip_objective(log_ratio, advantages, clip):
     """Sec. 2.3.4: ``mean_t min(r_t A_t, clip(r_t, 1 - c, 1 + c) A_t)``. [B], [B], scalar -> scalar."""
     _check_batch(log_ratio, advantages)
@@ -141,7 +159,7 @@ def ppo_kl_penalty_objective(log_ratio, advantages, kl, beta_kl):
 
 
 def fppo_objective(log_ratio, advantages, alpha, beta_f):
-    """Eq. 4.4: ``mean_t[r_t A_t] - beta_f mean_t[d_t]``, ``d_t = f_{1-alpha}(r_t)`` (SPEC section 4).
+    """Eq. 4.4: ``mean_t[r_t A_t] - beta_f mean_t[d_t]``, ``d_t = f_{1-alpha}(r_t)``.
 
     ``mean_t d_t`` estimates ``D_alpha(pi_old || pi_theta)`` from a_t ~ pi_old.
     log_ratio, advantages [B]; alpha, beta_f scalars (traced) -> scalar.

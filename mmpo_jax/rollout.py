@@ -1,7 +1,7 @@
 """Experience collection: a `lax.scan` of vmapped policy sampling and `env.step`.
 
 Shape convention: time-major [L, N] with L = T / N steps per environment and N environments.
-Observation normalisation and reward scaling (SPEC section 7) happen here, on the fly, as baselines'
+Observation normalisation and reward scaling happen here, on the fly, as baselines'
 VecNormalize does: the running observation statistics are updated with each step's observations
 before they are normalised, and rewards are divided by the running std of the discounted return.
 Logged returns are raw rewards.
@@ -15,7 +15,6 @@ import flax.struct
 import jax
 import jax.numpy as jnp
 
-from mmpo_jax import device_loops
 from mmpo_jax import normalization as norm
 from mmpo_jax.envs import batched_step
 from mmpo_jax.networks import Networks, PolicyParams, gaussian_log_prob, gaussian_sample
@@ -54,8 +53,8 @@ def init_collector(env, key: jax.Array, num_envs: int) -> Collector:
                      ep_return=jnp.zeros((num_envs,), jnp.float32))
 
 
-def _normalize(obs_rms: norm.RunningMeanStd, obs: jax.Array, enabled: bool) -> jax.Array:
-    return norm.rms_normalize(obs_rms, obs) if enabled else obs
+def _normalize(obs_rms: norm.RunningMeanStd, obs: jax.Array, enabled: bool, clip: float) -> jax.Array:
+    return norm.rms_normalize(obs_rms, obs, clip) if enabled else obs
 
 
 def env_action(action: jax.Array, clip_actions: bool) -> jax.Array:
@@ -63,23 +62,20 @@ def env_action(action: jax.Array, clip_actions: bool) -> jax.Array:
     return jnp.clip(action, -1.0, 1.0) if clip_actions else action
 
 
-def collect(env, nets: Networks, policy: PolicyParams, collector: Collector, key: jax.Array,
-            gamma: jax.Array, length: int, normalize_obs: bool = True,
-            scale_reward: bool = True, clip_actions: bool = True,
-            zero: jax.Array | None = None) -> tuple[Collector, Transition]:
-    """Run `length` steps of the N environments under `policy`; returns Transition [length, N].
+def make_step(env, nets: Networks, policy: PolicyParams, gamma: jax.Array, normalize_obs: bool = True,
+              scale_reward: bool = True, clip_actions: bool = True, obs_clip: float = 10.0):
+    """The rollout's scan body `step(collector, key) -> (collector, Transition [N])`: one step of the N
+    environments under `policy` (`collect` scans it; the training loop scans it itself).
 
     clip_actions: the env gets clip(a, -1, 1) (StaticConfig.action_bounds "clip"), else the raw
     sample ("simulator": the simulator clamps the controls, the control cost sees the raw action).
-    zero: `device_loops.runtime_zero(...)`; each step's Transition then passes through
-    `device_loops.opaque` before the scan stacks it (same values; the loop can stay on the GPU).
+    obs_clip: the bound of normalised observations (StaticConfig.obs_clip: 10, or 5 with data="ppo1").
     """
-
     env_step = batched_step(env)  # one flat batch of environments under the caller's vmaps
 
     def step(c: Collector, k: jax.Array) -> tuple[Collector, Transition]:
         obs_rms = norm.rms_update(c.obs_rms, c.env.obs) if normalize_obs else c.obs_rms
-        obs = _normalize(obs_rms, c.env.obs, normalize_obs)
+        obs = _normalize(obs_rms, c.env.obs, normalize_obs, obs_clip)
         mean, log_std = nets.policy(policy, obs)
         action = gaussian_sample(k, mean, log_std)
         env_state, res = env_step(c.env, env_action(action, clip_actions))
@@ -92,10 +88,22 @@ def collect(env, nets: Networks, policy: PolicyParams, collector: Collector, key
         tr = Transition(obs=obs, action=action, log_prob=gaussian_log_prob(mean, log_std, action),
                         reward=res.reward, scaled_reward=scaled, terminated=res.terminated,
                         truncated=res.truncated,
-                        next_obs=_normalize(obs_rms, res.final_obs, normalize_obs),
+                        next_obs=_normalize(obs_rms, res.final_obs, normalize_obs, obs_clip),
                         episode_return=jnp.where(done, ep_return, 0.0), episode_done=done)
         new = Collector(env=env_state, obs_rms=obs_rms, reward_scaler=scaler,
                         ep_return=jnp.where(done, 0.0, ep_return))
-        return new, device_loops.opaque(zero, tr)
+        return new, tr
 
+    return step
+
+
+def collect(env, nets: Networks, policy: PolicyParams, collector: Collector, key: jax.Array,
+            gamma: jax.Array, length: int, normalize_obs: bool = True,
+            scale_reward: bool = True, clip_actions: bool = True,
+            obs_clip: float = 10.0) -> tuple[Collector, Transition]:
+    """Run `length` steps of the N environments under `policy`; returns Transition [length, N].
+
+    A `lax.scan` of `make_step(...)` over `jax.random.split(key, length)` (one key per step).
+    """
+    step = make_step(env, nets, policy, gamma, normalize_obs, scale_reward, clip_actions, obs_clip)
     return jax.lax.scan(step, collector, jax.random.split(key, length))

@@ -1,10 +1,12 @@
-"""PPO-clip and PPO with the adaptive KL penalty (Sec. 2.3.4, Eq. 2.6; SPEC section 6).
+"""PPO-clip and PPO with the adaptive KL penalty (Sec. 2.3.4, Eq. 2.6).
 
 Both follow OpenAI baselines' ppo2 (mujoco defaults), whose code the thesis ran: one Adam (eps 1e-5)
 over the policy and a separate value network ("copy"), loss = -objective + value_coef * value loss,
-global gradient-norm clip `max_grad_norm`, advantages normalised per minibatch.
+global gradient-norm clip `max_grad_norm`, advantages normalised per minibatch (per batch with
+`data="ppo1"`).
 - `ppo` (clip): objective min(r A, clip(r, 1-c, 1+c) A); baselines' clipped value loss
-  0.5 * max((V-R)^2, (V_old + clip(V-V_old, -c, c) - R)^2); with `static.anneal` the learning rate
+  0.5 * max((V-R)^2, (V_old + clip(V-V_old, -c, c) - R)^2) (`static.value_clip`; off: ppo1's plain
+  mean (V-R)^2, which follows returns of any scale); with `static.anneal` the learning rate
   and the clip range fall linearly to 0 over training (thesis Sec. 3.4.3: clip = 0.2 m).
 - `ppo_kl`: objective mean(r A) - beta_kl * mean(KL(pi_theta || pi_old)) (Eq. 2.6) with the plain
   value loss; after each iteration beta_kl halves when the mean KL d < kl_target / 1.5 and doubles
@@ -19,9 +21,20 @@ import jax
 import jax.numpy as jnp
 import optax
 
-from mmpo_jax import device_loops, divergences, losses
+from mmpo_jax import divergences, losses
 from mmpo_jax.algorithms import base
 from mmpo_jax.networks import Networks, gaussian_log_prob
+
+
+# The hyperparameters each variant reads (the CLI rejects the others) and the defaults that differ
+# from `config.StaticConfig` / `config.Hyperparams` (baselines ppo2's mujoco settings: 32 minibatches).
+HPARAMS = ("lr", "clip", "gamma", "lam", "value_coef", "max_grad_norm")
+STATIC_DEFAULTS = dict(steps_per_iter=2048, epochs=10, minibatch_size=64, anneal=True)
+HPARAM_DEFAULTS = dict(lr=3e-4, gamma=0.99, lam=0.95, clip=0.2, value_coef=0.5, max_grad_norm=0.5)
+KL_HPARAMS = ("lr", "kl_target", "beta_kl", "gamma", "lam", "value_coef", "max_grad_norm")
+KL_STATIC_DEFAULTS = dict(steps_per_iter=2048, epochs=10, minibatch_size=64, anneal=False)
+KL_HPARAM_DEFAULTS = dict(lr=3e-4, gamma=0.99, lam=0.95, kl_target=0.01, beta_kl=1.0, value_coef=0.5,
+                          max_grad_norm=0.5)
 
 
 class PPOOpt(NamedTuple):
@@ -38,12 +51,6 @@ def _global_norm(tree) -> jax.Array:
     return tree_ns.norm(tree) if tree_ns is not None and hasattr(tree_ns, "norm") else optax.global_norm(tree)
 
 
-def clipped_value_loss(values, value_old, returns, clip):
-    """baselines ppo2's value loss 0.5 * mean(max((V-R)^2, (V_old + clip(V - V_old) - R)^2)); [B] -> ()."""
-    v_clipped = value_old + jnp.clip(values - value_old, -clip, clip)
-    return 0.5 * jnp.mean(jnp.maximum(jnp.square(values - returns), jnp.square(v_clipped - returns)))
-
-
 def make(static, nets: Networks, adaptive_kl: bool = False) -> base.Algorithm:
     """PPO-clip (`adaptive_kl=False`) or PPO adaptive-KL for a `StaticConfig`."""
     opt = base.adam()
@@ -55,7 +62,7 @@ def make(static, nets: Networks, adaptive_kl: bool = False) -> base.Algorithm:
 
     def loss_fn(params, mb: base.Batch, hp, clip, beta_kl):
         policy, value = params
-        adv = base.normalize_advantages(mb.advantage)
+        adv = base.minibatch_advantages(mb.advantage, static)
         mean, log_std = nets.policy(policy, mb.obs)
         log_ratio = gaussian_log_prob(mean, log_std, mb.action) - mb.log_prob_old
         v = nets.value(value, mb.obs)
@@ -65,7 +72,8 @@ def make(static, nets: Networks, adaptive_kl: bool = False) -> base.Algorithm:
             v_loss, _ = losses.value_loss(v, mb.returns)
         else:
             obj, _ = losses.ppo_clip_objective(log_ratio, adv, clip)
-            v_loss = clipped_value_loss(v, mb.value_old, mb.returns, clip)
+            v_loss = (losses.clipped_value_loss(v, mb.value_old, mb.returns, clip)[0] if static.value_clip
+                      else losses.value_loss(v, mb.returns)[0])
         return -obj + hp.value_coef * v_loss, {"loss_policy": -obj, "loss_value": v_loss}
 
     def minibatch(state: base.AlgoState, mb: base.Batch, hp, lr, clip):
@@ -78,11 +86,11 @@ def make(static, nets: Networks, adaptive_kl: bool = False) -> base.Algorithm:
         info["grad_norm"] = g_norm
         return state.replace(policy=policy, value=value, opt=PPOOpt(adam_state)), info
 
-    def update(state: base.AlgoState, batch: base.Batch, hp, key, progress):
+    def context(hp, progress):
         frac = 1.0 - progress if static.anneal else 1.0
-        lr, clip = hp.lr * frac, hp.clip * frac
-        state, info = base.batch_epochs(lambda s, mb: minibatch(s, mb, hp, lr, clip), state, batch, static, key,
-                                        device_loops.runtime_zero(progress))
+        return hp, hp.lr * frac, hp.clip * frac
+
+    def finish(state: base.AlgoState, batch: base.Batch, hp, ctx, info):
         info = jax.tree.map(jnp.mean, info)
         if adaptive_kl:
             mean, log_std = nets.policy(state.policy, batch.obs)
@@ -92,7 +100,8 @@ def make(static, nets: Networks, adaptive_kl: bool = False) -> base.Algorithm:
             state = state.replace(extra=PPOKLExtra(b))
             info["beta_kl"] = b
         else:
-            info["clip_range"] = jnp.asarray(clip, jnp.float32)
+            info["clip_range"] = jnp.asarray(ctx[2], jnp.float32)
         return state, info
 
-    return base.Algorithm(init, update)
+    learner = base.batch_learner(static, lambda s, mb, ctx: minibatch(s, mb, *ctx), context, finish)
+    return base.Algorithm(init, learner)
