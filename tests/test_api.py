@@ -49,6 +49,7 @@ def test_package_names():
         mmpo_jax.no_such_name  # noqa: B018
 
 
+@pytest.mark.slow
 def test_train_grid_shapes_callbacks_and_the_sweeps_results(tmp_path):
     seen = []
     res = mmpo_jax.train_grid("mmpo", "point_mass", grid={"eps": [0.01, 0.02]}, seeds=[0, 1], chunk=2,

@@ -68,6 +68,7 @@ def test_training_is_bit_identical_with_and_without(algo):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("algo", ["mmpo", "ppo_kl", "trpo"])
 def test_the_training_loops_update_equals_the_algorithms_own(algo):
     """`Trainer.update` (the training loop's copy of the learner loop, through `on_device`) and

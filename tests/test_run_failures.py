@@ -50,6 +50,7 @@ def test_out_below_a_file_exits_2(tmp_path, capsys):
     assert sorted(os.listdir(tmp_path)) == ["afile"]
 
 
+@pytest.mark.slow
 def test_unusable_out_from_the_command_line_has_no_traceback(tmp_path):
     r = _cli(TINY + ["out=/proc/forbidden"], tmp_path)
     assert r.returncode == 2, r.stderr
@@ -180,6 +181,7 @@ def test_closed_loop_wakeups_are_dropped_and_other_unraisables_kept(monkeypatch)
     assert seen == ["RuntimeError('something else')"]
 
 
+@pytest.mark.slow
 def test_plain_run_and_corrupt_checkpoint_print_no_notice_or_traceback(tmp_path):
     out = str(tmp_path / "run")
     r = _cli(TINY + [f"out={out}"], tmp_path, env={runner.STOP_ENV: "1"})
@@ -195,6 +197,7 @@ def test_plain_run_and_corrupt_checkpoint_print_no_notice_or_traceback(tmp_path)
     assert "Traceback" not in r.stderr and "Event loop is closed" not in r.stderr, r.stderr
 
 
+@pytest.mark.slow
 def test_mjx_tasks_build_without_library_notices():
     code = ("from mmpo_jax import envs\n"
             "envs.make('inverted_pendulum'); envs.make('swimmer'); print('built')\n")

@@ -59,6 +59,7 @@ def _events(out):
     return tensorboard.read_scalars(os.path.join(out, "tensorboard"))
 
 
+@pytest.mark.slow
 def test_sweep_writes_one_run_per_point_and_seed_and_resumes_without_duplicates(tmp_path, monkeypatch):
     full = str(tmp_path / "full")
     old = os.umask(0o027)

@@ -60,6 +60,7 @@ def _toy_batch(key, n=128, obs=3, act=2):
                       value_old=jnp.zeros((n,)), mean_old=mean_old, log_std_old=log_std_old)
 
 
+@pytest.mark.slow
 def test_decay_at_progress_p_equals_a_constant_lr_scaled_by_1_minus_p():
     """Every Adam (the three policy Adams and the value Adam) sees the scheduled rate."""
     static = toy_static(minibatch_size=32, epochs=1)
@@ -78,6 +79,7 @@ def test_decay_at_progress_p_equals_a_constant_lr_scaled_by_1_minus_p():
     assert not np.allclose(c.policy.log_std, a.policy.log_std)
 
 
+@pytest.mark.slow
 def test_both_schedules_and_both_kl_directions_run_in_one_compiled_program():
     static = toy_static()
     traces = []
