@@ -47,13 +47,14 @@ def test_on_device_wraps_a_scan_body_without_changing_it():
     assert device_loops.on_device(None, body) is body
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("algo", ["mmpo", "ppo", "trpo"])
 def test_training_is_bit_identical_with_and_without(algo):
     """Each algorithm's minibatch loops, the rollout, GAE and the iteration metrics go through
     `opaque`; switching it off (`make_train(..., opaque_copies=False)`) gives the same bits."""
     hp = config.default_hparams(algo).as_arrays()
     key = jax.random.PRNGKey(5)
-    static = toy_static(algo, total_steps=2 * 256)
+    static = toy_static(algo)  # the program tests/test_train.py compiles too (shared compilation cache)
     jaxpr_on = str(jax.make_jaxpr(make_train(static))(hp, key))
     state_on, on = jax.jit(make_train(static))(hp, key)
     jaxpr_off = str(jax.make_jaxpr(make_train(static, opaque_copies=False))(hp, key))
@@ -67,6 +68,7 @@ def test_training_is_bit_identical_with_and_without(algo):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("algo", ["mmpo", "ppo_kl", "trpo"])
 def test_the_training_loops_update_equals_the_algorithms_own(algo):
     """`Trainer.update` (the training loop's copy of the learner loop, through `on_device`) and
