@@ -76,6 +76,7 @@ def test_environment_record_names_the_cholesky_choice_without_touching_the_envir
     assert dict(os.environ) == before and not os.path.exists("/nonexistent/x")
 
 
+@pytest.mark.slow
 def test_disable_bits_switch_physics_parts_off_and_a_bad_name_is_named():
     from mujoco import mjx
 
@@ -333,6 +334,7 @@ def test_job_row_reads_the_sweep_timing_and_its_log(tmp_path):
     assert stopped["error"].startswith("killed at max_seconds")
 
 
+@pytest.mark.slow
 def test_table3_4_stop_signals_every_sweep_at_once(tmp_path):
     """At max_seconds every running sweep gets SIGTERM before any is waited for (their shutdowns
     overlap); each is recorded as killed at max_seconds."""

@@ -265,7 +265,8 @@ def test_point_mass_optional_termination_and_jit_vmap():
     assert any_term.all()
 
 
-@pytest.mark.parametrize("name", ["point_mass", pytest.param("inverted_pendulum", marks=pytest.mark.slow)])
+@pytest.mark.slow
+@pytest.mark.parametrize("name", ["point_mass", "inverted_pendulum"])
 def test_batched_step_flattens_outer_vmaps_without_changing_a_bit(name):
     """envs.batched_step under vmap steps one flat [R * N] batch: every output equals nested
     vmap(vmap(env.step)) exactly, with batched or shared (unbatched) actions and two outer vmaps."""

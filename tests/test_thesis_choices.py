@@ -124,6 +124,7 @@ def test_kl_direction_selects_the_divergence_the_ramp_bounds():
     np.testing.assert_allclose(g(mean_new, 1.0), g_rev, rtol=1e-5, atol=1e-8)
 
 
+@pytest.mark.slow
 def test_kl_direction_changes_only_the_kl_step():
     """With the ramp inactive (eps huge) both directions give the same update; with it active they differ."""
     static = toy_static(minibatch_size=32, epochs=1)
@@ -132,7 +133,8 @@ def test_kl_direction_changes_only_the_kl_step():
     hp = lambda eps, d: config.default_hparams("mmpo", eps=eps, kl_direction=d, lr=1e-2).as_arrays()  # noqa: E731
     state = algo.init(jax.random.PRNGKey(7), hp(1.0, 0.0))
     key = jax.random.PRNGKey(8)
-    upd = lambda h: jax.tree.leaves(algo.update(state, batch, h, key, jnp.float32(0.0))[0].policy)  # noqa: E731
+    upd_jit = jax.jit(lambda h: algo.update(state, batch, h, key, jnp.float32(0.0))[0].policy)  # one compile
+    upd = lambda h: jax.tree.leaves(upd_jit(h))  # noqa: E731
     for x, y in zip(upd(hp(1e3, 0.0)), upd(hp(1e3, 1.0))):
         np.testing.assert_array_equal(x, y)
     assert any(not np.allclose(x, y) for x, y in zip(upd(hp(1e-6, 0.0)), upd(hp(1e-6, 1.0))))
@@ -193,6 +195,7 @@ def test_ppo1_data_handling():
         toy_static(data="ppo2")
 
 
+@pytest.mark.slow
 def test_ppo1_rollout_clips_observations_at_5_and_keeps_raw_rewards():
     env = make_env("point_mass")
     nets = make_networks(env.observation_size, env.action_size)
@@ -209,6 +212,7 @@ def test_ppo1_rollout_clips_observations_at_5_and_keeps_raw_rewards():
     assert not np.allclose(t10.scaled_reward, t10.reward)
 
 
+@pytest.mark.slow
 def test_trainer_reads_the_data_key():
     """data=ppo1 reaches the rollout: scaled rewards equal raw rewards in the collected trajectory."""
     t = make_trainer(toy_static(data="ppo1"))
@@ -233,6 +237,7 @@ def test_fig36_baselines_are_the_baselines_scripts_settings():
     assert php.value_coef == 1.0 and math.isinf(php.max_grad_norm)
 
 
+@pytest.mark.slow
 def test_value_clip_off_gives_ppo1s_plain_value_loss_and_changes_nothing_else():
     from mmpo_jax.algorithms import ppo
 
