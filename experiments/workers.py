@@ -1,7 +1,7 @@
 """`workers=N|auto`: a sweep's pieces (one task x one algorithm group: one compiled program each)
 side by side as worker processes on one GPU, into one run directory with one report.
 
-The parent starts up to N children `python -m experiments.workers TASK GROUP <the sweep's words>`
+The parent starts up to N children `python -m experiments.worker_child TASK GROUP <the sweep's words>`
 for the pieces without parts/<task>__<group>.npz (each runs its piece by `runner.run_sweep(spec,
 only=...)`, with the task's random baseline when its group is the first), the next as one ends,
 and relays their lines (tagged [task/group]; progress lines in place on a terminal, after a count
@@ -31,8 +31,7 @@ import tempfile
 import threading
 import time
 
-from mmpo_jax import sharding, xla_flags
-from mmpo_jax.config import ConfigError
+from mmpo_jax import sharding
 
 from experiments import runner
 from experiments.spec import SweepSpec, UsageError
@@ -171,7 +170,7 @@ class Worker:
 
     def __init__(self, spec: SweepSpec, task: str, group: str, env: dict, console: Console):
         self.tag = f"{task}/{group}"
-        cmd = [sys.executable, "-m", "experiments.workers", task, group, *spec.argv]
+        cmd = [sys.executable, "-m", "experiments.worker_child", task, group, *spec.argv]
         self.proc = subprocess.Popen(cmd, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
                                      bufsize=1, start_new_session=True)  # Ctrl-C reaches it through us, once
         self.threads = [threading.Thread(target=_pump, args=(pipe, console, self.tag, is_err), daemon=True)
@@ -269,30 +268,3 @@ def _schedule(spec, todo, count, env, console, environ) -> tuple[list[tuple[str,
         if main_thread:
             signal.signal(signal.SIGTERM, old)
     return failed, signals > 0
-
-
-# ----------------------------------------------------------------------------------------- child
-
-def child_main(argv: list[str]) -> int:
-    """`python -m experiments.workers TASK GROUP WORD...`: the piece TASK x GROUP of the sweep the
-    words describe, on one device, with relayed progress lines; no report."""
-    task, group, words = argv[0], argv[1], argv[2:]
-    xla_flags.enable_loop_command_buffers()
-    from experiments import sweep
-
-    try:
-        spec = sweep.parse(words)
-    except ConfigError as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 2
-    if (task, group) not in pieces(spec):
-        print(f"error: {task}/{group} is not a piece of this sweep; pieces: "
-              + ", ".join(f"{t}/{g}" for t, g in pieces(spec)), file=sys.stderr)
-        return 2
-    spec.progress = "off" if spec.progress == "off" else "relay"
-    spec.devices, spec.workers = 1, 1
-    return runner.run_sweep(spec, only=(task, group))
-
-
-if __name__ == "__main__":
-    sys.exit(child_main(sys.argv[1:]))

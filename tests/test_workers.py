@@ -10,7 +10,7 @@ import sys
 import numpy as np
 import pytest
 
-from experiments import runner, sweep, workers
+from experiments import runner, sweep, worker_child, workers
 from experiments.files import load_npz
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
@@ -87,7 +87,7 @@ def test_child_env_shares_the_gpu_memory():
 
 def test_child_refuses_a_piece_not_in_the_sweep(tmp_path, monkeypatch, capsys):
     monkeypatch.chdir(tmp_path)
-    assert workers.child_main(["point_mass", "trpo", *TINY, "out=never"]) == 2
+    assert worker_child.main(["point_mass", "trpo", *TINY, "out=never"]) == 2
     assert "point_mass/trpo is not a piece of this sweep; pieces: point_mass/mmpo, point_mass/ppo" in \
         capsys.readouterr().err
     assert os.listdir(tmp_path) == []
