@@ -79,6 +79,16 @@ def _parse_int(key: str, s: str, minimum: int = 1) -> int:
     return v
 
 
+def _parse_count_or(key: str, s: str, word: str) -> int | str:
+    """`word` itself or an integer >= 1 (`devices=all`, `workers=auto`)."""
+    if s == word:
+        return s
+    try:
+        return _parse_int(key, s)
+    except UsageError:
+        raise UsageError(f"{key}={s!r} is not valid; expected {word} or an integer >= 1") from None
+
+
 def _parse_bool(key: str, s: str) -> bool:
     t = s.lower()
     if t in ("1", "true", "yes", "on"):
@@ -240,28 +250,18 @@ def parse(argv: list[str]) -> SweepSpec:
     if progress not in ("on", "off", "auto"):
         raise UsageError(f"progress={progress!r} is not valid; valid choices: on, off, auto")
 
-    devices = words.get("devices", "all")
-    if devices != "all":
-        try:
-            devices = _parse_int("devices", devices)
-        except UsageError:
-            raise UsageError(f"devices={devices!r} is not valid; expected all or an integer >= 1") from None
+    devices = _parse_count_or("devices", words.get("devices", "all"), "all")
     distributed = words.get("distributed", "auto")
     if distributed not in ("on", "off", "auto"):
         raise UsageError(f"distributed={distributed!r} is not valid; valid choices: auto, on, off")
 
-    workers = words.get("workers", "auto")
-    if workers != "auto":
-        try:
-            workers = _parse_int("workers", workers)
-        except UsageError:
-            raise UsageError(f"workers={workers!r} is not valid; expected auto or an integer >= 1") from None
-        if workers > 1 and devices not in ("all", 1):
-            raise UsageError(f"workers={workers} with devices={devices}: each worker uses one device; "
-                             f"use devices=1 (or all) with workers, or workers=1 to shard over {devices} devices")
-        if workers > 1 and distributed == "on":
-            raise UsageError(f"workers={workers} with distributed=on: workers share one host's GPU; "
-                             f"use workers=1 with distributed=on")
+    workers = _parse_count_or("workers", words.get("workers", "auto"), "auto")
+    if workers != "auto" and workers > 1 and devices not in ("all", 1):
+        raise UsageError(f"workers={workers} with devices={devices}: each worker uses one device; "
+                         f"use devices=1 (or all) with workers, or workers=1 to shard over {devices} devices")
+    if workers != "auto" and workers > 1 and distributed == "on":
+        raise UsageError(f"workers={workers} with distributed=on: workers share one host's GPU; "
+                         f"use workers=1 with distributed=on")
 
     tensorboard = words.get("tensorboard", "on")
     if tensorboard not in ("on", "off"):
