@@ -5,10 +5,14 @@
   any test, worker or earlier run, is loaded instead of compiled again.
 - `mjx` (session): each MJX task built once and its rollout program compiled once per process;
   `mjx.env(name, **make_kwargs)` and `mjx.rollout(name, keys, actions, **make_kwargs)`.
+- `child_env` (session): the environment for a child process (`python -m experiments.sweep`, a
+  script): this checkout first on the path and the same compilation cache, so a child loads the
+  programs the tests (or earlier children) compiled.
 - Grouping for `--dist loadgroup`: tests that use `mjx` for one task run on that task's worker
   (group "mjx-<task>", taken from the test's `name` parameter or an explicit
   `@pytest.mark.xdist_group("mjx-<task>")`), so the task compiles once per run, whatever file the
-  test is in; any other test runs on the worker of its file.
+  test is in; the files that share tests/toy.py's programs run in one group each (FILE_GROUPS);
+  any other test runs on the worker of its file.
 """
 
 import functools
@@ -19,18 +23,26 @@ from typing import NamedTuple
 import pytest
 
 MJX_GROUP = "mjx-"
+# files whose tests build the same toy programs (tests/toy.py) run on one worker, one after the
+# other, so each program is compiled once and then loaded from the compilation cache
+FILE_GROUPS = {f"tests/test_{name}.py": group for group, names in {
+    "toy-train": ("train", "device_loops", "thesis_choices"),
+    "toy-sweep": ("sweep", "run_failures", "tensorboard", "api", "workers"),
+}.items() for name in names}
 
 
 # --------------------------------------------------------------------------------- xdist groups
 
 def _group(item) -> str:
     """The xdist group of a test without an explicit one: "mjx-<task>" for a test that uses `mjx`
-    with a `name` parameter, else its file (module-level caches stay on one worker)."""
+    with a `name` parameter, else its file's (FILE_GROUPS, or the file: module-level caches stay on
+    one worker)."""
     if "mjx" in getattr(item, "fixturenames", ()):
         name = getattr(getattr(item, "callspec", None), "params", {}).get("name")
         if isinstance(name, str):
             return MJX_GROUP + name
-    return item.nodeid.split("::", 1)[0]
+    path = item.nodeid.split("::", 1)[0]
+    return FILE_GROUPS.get(path, path)
 
 
 @pytest.hookimpl(tryfirst=True)
@@ -74,6 +86,30 @@ def jax_compilation_cache(pytestconfig, tmp_path_factory):
     yield path
     for n, v in old.items():
         jax.config.update(n, v)
+
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+
+
+def subprocess_env(cache_dir, extra=None) -> dict:
+    """os.environ for a child: this checkout first on PYTHONPATH, JAX's persistent compilation cache
+    at `cache_dir` for every program (no minimum compile time or size), no sweep test hooks, then
+    `extra`."""
+    from experiments import runner, workers
+
+    hooks = (runner.STOP_ENV, runner.PROCESS_ENV, workers.PIECE_STOP_ENV)
+    env = {k: v for k, v in os.environ.items() if k not in hooks}
+    env.update(PYTHONPATH=ROOT + os.pathsep + os.environ.get("PYTHONPATH", ""),
+               JAX_COMPILATION_CACHE_DIR=str(cache_dir), JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS="0",
+               JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES="0")
+    env.update(extra or {})
+    return env
+
+
+@pytest.fixture(scope="session")
+def child_env(jax_compilation_cache):
+    """`child_env(extra=None)`: `subprocess_env` with the session's compilation cache."""
+    return lambda extra=None: subprocess_env(jax_compilation_cache, extra)
 
 
 # ------------------------------------------------------------------------------------ MJX tasks

@@ -13,7 +13,9 @@ import mmpo_jax
 from mmpo_jax import api, config
 from mmpo_jax.config import ConfigError
 
-STATIC = dict(total_steps=512, steps_per_iter=128, num_envs=8, minibatch_size=32, epochs=2, eval_episodes=2)
+from tests import toy
+
+STATIC = toy.API_STATIC  # the shared tiny sweep's settings: its 2 x 2 MMPO programs are in the cache
 
 
 def test_grid_points():

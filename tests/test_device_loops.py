@@ -9,7 +9,7 @@ import pytest
 from mmpo_jax import config, device_loops
 from mmpo_jax.train import make_train
 
-from tests.test_train import toy_static
+from tests.toy import toy_static
 
 
 def test_opaque_keeps_every_bit():

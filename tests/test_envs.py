@@ -265,31 +265,60 @@ def test_point_mass_optional_termination_and_jit_vmap():
     assert any_term.all()
 
 
+def _same(a, b):
+    leaves_a, leaves_b = jax.tree.leaves(a), jax.tree.leaves(b)
+    return len(leaves_a) == len(leaves_b) and all(
+        x.shape == y.shape and bool(jnp.array_equal(x, y)) for x, y in zip(leaves_a, leaves_b))
+
+
+def _nested_first_step(env):
+    """One program: reset the envs of `keys` [N] and take one vmap(vmap(env.step)) step of them as
+    [1, N] (the compiled rollout's first step is the flat vmap(env.step) one)."""
+
+    def first(keys, actions):
+        states = jax.tree.map(lambda x: x[None], jax.vmap(env.reset)(keys))
+        state, res = jax.vmap(jax.vmap(env.step))(states, actions[None])
+        return jax.tree.map(lambda x: x[0], (state.obs, state.steps, res.reward, res.terminated, res.truncated,
+                                             res.final_obs))
+
+    return jax.jit(first)
+
+
 @pytest.mark.slow
-@pytest.mark.parametrize("name", ["point_mass", "inverted_pendulum"])
-def test_batched_step_flattens_outer_vmaps_without_changing_a_bit(name):
+def test_batched_step_flattens_outer_vmaps_without_changing_a_bit():
     """envs.batched_step under vmap steps one flat [R * N] batch: every output equals nested
-    vmap(vmap(env.step)) exactly, with batched or shared (unbatched) actions and two outer vmaps."""
-    env = envs.make(name)
+    vmap(vmap(env.step)) exactly, with batched or shared (unbatched) actions, two outer vmaps or none
+    (on the toy task: the mechanism does not depend on the env)."""
+    env = envs.make("point_mass")
     r, n = 3, 4
-    # jitted: op-by-op MJX (many tiny ops with the unrolled Cholesky) made this test 87 s, now 51 s
     flat = jax.jit(jax.vmap(env.reset))(jax.random.split(jax.random.PRNGKey(0), r * n))
     states = jax.tree.map(lambda x: x.reshape((r, n) + x.shape[1:]), flat)
     actions = jax.random.uniform(jax.random.PRNGKey(1), (r, n, env.action_size), minval=-1.0, maxval=1.0)
     step = envs.batched_step(env)
-    nested = jax.vmap(jax.vmap(env.step))
-
-    def same(a, b):
-        leaves_a, leaves_b = jax.tree.leaves(a), jax.tree.leaves(b)
-        return len(leaves_a) == len(leaves_b) and all(
-            x.shape == y.shape and bool(jnp.array_equal(x, y)) for x, y in zip(leaves_a, leaves_b))
-
-    expect = jax.jit(nested)(states, actions)
-    assert same(jax.jit(jax.vmap(step))(states, actions), expect)
-    if name != "point_mass":
-        return  # the other cases compile the MJX step three more times: the toy covers them
+    expect = jax.jit(jax.vmap(jax.vmap(env.step)))(states, actions)
+    assert _same(jax.jit(jax.vmap(step))(states, actions), expect)
     shared = jax.jit(jax.vmap(jax.vmap(env.step), (0, None)))(states, actions[0])
-    assert same(jax.jit(jax.vmap(step, (0, None)))(states, actions[0]), shared)
+    assert _same(jax.jit(jax.vmap(step, (0, None)))(states, actions[0]), shared)
     two = jax.jit(jax.vmap(jax.vmap(step)))(jax.tree.map(lambda x: x[None], states), actions[None])
-    assert same(jax.tree.map(lambda x: x[0], two), expect)
-    assert same(jax.jit(step)(flat, actions.reshape(r * n, -1)), jax.jit(jax.vmap(env.step))(flat, actions.reshape(r * n, -1)))
+    assert _same(jax.tree.map(lambda x: x[0], two), expect)
+    flat_actions = actions.reshape(r * n, -1)
+    assert _same(jax.jit(step)(flat, flat_actions), jax.jit(jax.vmap(env.step))(flat, flat_actions))
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("name", ["inverted_pendulum"])
+def test_nested_vmaps_of_an_mjx_step_equal_the_flat_one(mjx, name):
+    """What batched_step relies on for MJX: a step batched over two leading axes, vmap(vmap(env.step))
+    on [1, N], gives the bits of the flat vmap(env.step) on [N] (the first step of the compiled
+    rollout, from the same keys and actions)."""
+    env = built(mjx, name)
+    r, actions = rollout(mjx, name, "random")
+    keys = jax.random.split(jax.random.PRNGKey(0), N_ENVS)
+    obs, steps, reward, terminated, truncated, final_obs = map(
+        np.asarray, _nested_first_step(env)(keys, jnp.asarray(actions[0])))
+    np.testing.assert_array_equal(obs, r.obs[0])
+    np.testing.assert_array_equal(steps, r.steps[0])
+    np.testing.assert_array_equal(reward, r.reward[0])
+    np.testing.assert_array_equal(terminated, r.terminated[0])
+    np.testing.assert_array_equal(truncated, r.truncated[0])
+    np.testing.assert_array_equal(final_obs, r.final_obs[0])

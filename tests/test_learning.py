@@ -3,8 +3,9 @@
 Every algorithm learns the pure-JAX point_mass task, and the properties (MMPO's KL bound, TRPO's
 divergence bound on accepted steps, MMPO+Ent's entropy rate) are checked on those same toy runs:
 one compiled program per algorithm, swept values (eps, beta) reuse it. On MJX inverted_pendulum
-(slow: compiles the MJX training program), MMPO learns within its KL bound and f-PPO trains with
-one environment.
+(slow: compiles the MJX training program), MMPO learns with one environment within its KL bound
+(one MJX program: the training loop of every algorithm sees only batches, and each algorithm learns
+point_mass above).
 """
 
 import functools
@@ -85,31 +86,17 @@ def test_mmpo_ent_lowers_entropy_at_least_at_rate_beta():
     assert np.asarray(m["entropy"])[-1] < np.asarray(m_plain["entropy"])[-1]
 
 
-@functools.lru_cache(maxsize=None)
-def _pendulum_train(algo, num_envs=16, iterations=25, steps_per_iter=1024):
-    """One compiled program per (algorithm, shape)."""
-    static = config.default_static(algo, "inverted_pendulum", num_envs=num_envs, steps_per_iter=steps_per_iter,
-                                   minibatch_size=64, epochs=5, total_steps=iterations * steps_per_iter,
-                                   value_minibatch=64)
-    return jax.jit(make_train(static))
-
-
 @pytest.mark.slow
-@pytest.mark.parametrize("algo", ["fppo"])  # ppo / ppo_kl share its loop; each learns point_mass above
-def test_other_algorithms_run_on_mjx_pendulum_with_one_env(algo):
-    state, m = _pendulum_train(algo, num_envs=1, iterations=3, steps_per_iter=256)(
-        config.default_hparams(algo).as_arrays(), jax.random.PRNGKey(0))
+def test_mmpo_learns_inverted_pendulum_with_one_env_and_keeps_kl_bound():
+    """25 iterations of 1024 steps of ONE MJX environment (a rollout of 1024 steps per iteration)."""
+    static = config.default_static("mmpo", "inverted_pendulum", num_envs=1, steps_per_iter=1024, minibatch_size=64,
+                                   epochs=5, total_steps=25 * 1024, value_minibatch=64)
+    hp = config.default_hparams("mmpo", eps=0.015)
+    state, m = jax.jit(make_train(static))(hp.as_arrays(), jax.random.PRNGKey(0))
     assert float(m["nan"][-1]) == 0.0
     for k in ("entropy", "kl", "loss_value"):
         assert np.all(np.isfinite(np.asarray(m[k]))), k
     assert np.nansum(np.asarray(m["episodes"])) > 0
-
-
-@pytest.mark.slow
-def test_mmpo_learns_inverted_pendulum_and_keeps_kl_bound():
-    hp = config.default_hparams("mmpo", eps=0.015)
-    state, m = _pendulum_train("mmpo")(hp.as_arrays(), jax.random.PRNGKey(0))
-    assert float(m["nan"][-1]) == 0.0
     ret = np.asarray(m["episode_return"])
     assert np.nanmean(ret[-3:]) > 3 * np.nanmean(ret[:2]), ret
     kl = np.asarray(m["kl"])

@@ -1,6 +1,5 @@
 """The LAPACK-free orthogonal initialiser, and the init it keeps from deadlocking on CPU."""
 
-import os
 import subprocess
 import sys
 import textwrap
@@ -40,7 +39,7 @@ def test_orthogonal_keys_differ_and_bad_shape():
 
 
 @pytest.mark.slow
-def test_init_of_64_envs_does_not_deadlock_on_cpu():
+def test_init_of_64_envs_does_not_deadlock_on_cpu(child_env):
     """jit(vmap(trainer.init)) of 2 runs x 64 inverted_pendulum envs hung forever on XLA:CPU while the
     networks used flax's QR-based orthogonal init (a LAPACK custom call beside the wide env reset).
     Run in a child with a time limit, so a regression fails instead of hanging the suite."""
@@ -54,9 +53,9 @@ def test_init_of_64_envs_does_not_deadlock_on_cpu():
         s = jax.block_until_ready(jax.jit(jax.vmap(tr.init))(hps, jax.random.split(jax.random.PRNGKey(0), 2)))
         print("init done", s.collector.obs.shape if hasattr(s.collector, "obs") else "")
     """)
-    env = dict(os.environ, PYTHONPATH=os.pathsep.join([os.getcwd(), os.environ.get("PYTHONPATH", "")]))
     try:
-        out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=240, env=env)
+        out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=240,
+                             env=child_env())
     except subprocess.TimeoutExpired:
         pytest.fail("trainer init of 2 x 64 envs did not finish in 240 s (deadlock?)")
     assert out.returncode == 0 and "init done" in out.stdout, out.stderr[-2000:]

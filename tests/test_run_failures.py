@@ -13,15 +13,15 @@ import pytest
 
 from experiments import files, report, runner, spec, sweep
 
-ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-TINY = ["env=point_mass", "total_steps=512", "steps_per_iter=128", "num_envs=8", "minibatch_size=32",
-        "epochs=2", "eval_episodes=2", "checkpoint_every=2", "progress=off", "seeds=1"]
+from tests import toy
+
+TINY = toy.TINY + ["progress=off"]  # the shared 2 x 2 MMPO sweep (its programs are in the cache)
 
 
-def _cli(args, cwd, env=None, timeout=300):
-    """`python -m experiments.sweep args` from `cwd` with this checkout first on the path."""
-    e = dict(os.environ, PYTHONPATH=ROOT + os.pathsep + os.environ.get("PYTHONPATH", ""), **(env or {}))
-    return subprocess.run([sys.executable, "-m", "experiments.sweep", *args], cwd=cwd, env=e,
+def _cli(child_env, args, cwd, env=None, timeout=300):
+    """`python -m experiments.sweep args` from `cwd` (conftest's `child_env`: this checkout, the
+    session's compilation cache)."""
+    return subprocess.run([sys.executable, "-m", "experiments.sweep", *args], cwd=cwd, env=child_env(env),
                           capture_output=True, text=True, timeout=timeout)
 
 
@@ -51,8 +51,8 @@ def test_out_below_a_file_exits_2(tmp_path, capsys):
 
 
 @pytest.mark.slow
-def test_unusable_out_from_the_command_line_has_no_traceback(tmp_path):
-    r = _cli(TINY + ["out=/proc/forbidden"], tmp_path)
+def test_unusable_out_from_the_command_line_has_no_traceback(tmp_path, child_env):
+    r = _cli(child_env, TINY + ["out=/proc/forbidden"], tmp_path)
     assert r.returncode == 2, r.stderr
     assert r.stderr.startswith("error: out=/proc/forbidden cannot be used"), r.stderr
     assert "Traceback" not in r.stderr and r.stdout == ""
@@ -182,33 +182,31 @@ def test_closed_loop_wakeups_are_dropped_and_other_unraisables_kept(monkeypatch)
 
 
 @pytest.mark.slow
-def test_plain_run_and_corrupt_checkpoint_print_no_notice_or_traceback(tmp_path):
+def test_plain_run_and_corrupt_checkpoint_print_no_notice_or_traceback(tmp_path, child_env):
     out = str(tmp_path / "run")
-    r = _cli(TINY + [f"out={out}"], tmp_path, env={runner.STOP_ENV: "1"})
+    r = _cli(child_env, TINY + [f"out={out}"], tmp_path, env={runner.STOP_ENV: "1"})
     assert r.returncode == 130, r.stderr
     assert r.stderr == ""  # no warning of jax, orbax, brax or matplotlib on a plain run
     assert "Failed to import" not in r.stdout
     manifest = os.path.join(out, "checkpoints", "point_mass__mmpo", "2", "state", "manifest.ocdbt")
     with open(manifest, "wb") as f:
         f.write(b"garbage")
-    r = _cli(TINY + [f"out={out}"], tmp_path)
+    r = _cli(child_env, TINY + [f"out={out}"], tmp_path)
     assert r.returncode == 2
     assert r.stderr.startswith("error: checkpoint ") and "unreadable" in r.stderr, r.stderr
     assert "Traceback" not in r.stderr and "Event loop is closed" not in r.stderr, r.stderr
 
 
 @pytest.mark.slow
-def test_mjx_tasks_build_without_library_notices():
+def test_mjx_tasks_build_without_library_notices(child_env):
     code = ("from mmpo_jax import envs\n"
             "envs.make('inverted_pendulum'); envs.make('swimmer'); print('built')\n")
-    e = dict(os.environ, PYTHONPATH=ROOT + os.pathsep + os.environ.get("PYTHONPATH", ""))
-    r = subprocess.run([sys.executable, "-c", code], env=e, capture_output=True, text=True, timeout=300)
+    r = subprocess.run([sys.executable, "-c", code], env=child_env(), capture_output=True, text=True, timeout=300)
     assert r.returncode == 0, r.stderr
     assert r.stdout == "built\n" and r.stderr == "", (r.stdout, r.stderr)
 
 
-def test_runner_does_not_import_the_command_line():
+def test_runner_does_not_import_the_command_line(child_env):
     code = "import sys, experiments.runner\nprint('experiments.sweep' in sys.modules)\n"
-    e = dict(os.environ, PYTHONPATH=ROOT + os.pathsep + os.environ.get("PYTHONPATH", ""))
-    r = subprocess.run([sys.executable, "-c", code], env=e, capture_output=True, text=True, timeout=300)
+    r = subprocess.run([sys.executable, "-c", code], env=child_env(), capture_output=True, text=True, timeout=300)
     assert r.stdout.strip() == "False", r.stderr

@@ -29,11 +29,11 @@ import pytest
 from experiments import runner, sweep
 from experiments.files import load_npz
 from mmpo_jax import sharding
+from tests import toy
 
 pytestmark = pytest.mark.filterwarnings("ignore::pytest.PytestUnraisableExceptionWarning")
 
-TINY = ["env=point_mass", "total_steps=512", "steps_per_iter=128", "num_envs=8", "minibatch_size=32",
-        "epochs=2", "eval_episodes=2", "checkpoint_every=2", "progress=on", "lr=3e-4,1e-3", "seeds=3"]
+TINY = toy.SWEEP + ["progress=on", "lr=3e-4,1e-3", "seeds=3"]  # tests/toy.py's tiny sweep, 2 x 3 runs
 TOL = dict(rtol=1e-4, atol=1e-6)  # sharded vs devices=1: float32 rounding (seen: |diff| <= 2.4e-7)
 
 
@@ -127,15 +127,12 @@ def test_devices_and_distributed_keys(tmp_path, monkeypatch, capsys):
 # --------------------------------------------------------------------- sharded sweeps (child, 4 CPUs)
 
 @pytest.fixture(scope="module")
-def child(tmp_path_factory):
+def child(tmp_path_factory, child_env):
     out = tmp_path_factory.mktemp("sharded")
     # the 4 simulated devices are threads of one process: on a loaded 2-core machine one can reach a
     # collective > 40 s (XLA's default) after the others, which then abort the process; allow 600 s
     flags = "--xla_force_host_platform_device_count=4 --xla_cpu_collective_call_terminate_timeout_seconds=600"
-    env = {**os.environ, "XLA_FLAGS": flags,
-           "JAX_PLATFORMS": "cpu", "PYTHONPATH": os.getcwd() + os.pathsep + os.environ.get("PYTHONPATH", "")}
-    for k in (runner.STOP_ENV, runner.PROCESS_ENV):
-        env.pop(k, None)
+    env = child_env({"XLA_FLAGS": flags, "JAX_PLATFORMS": "cpu"})  # the cache keys name the flags
     t0 = time.perf_counter()
     p = subprocess.run([sys.executable, os.path.abspath(__file__), str(out)], env=env, capture_output=True,
                        text=True, timeout=600)
@@ -231,10 +228,10 @@ def _child(out: str) -> None:
     import jax
 
     assert jax.device_count() == 4, jax.devices()
-    cache = os.path.join(out, "jax_cache")
-    jax.config.update("jax_compilation_cache_dir", cache)
-    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
-    jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
+    if not jax.config.jax_compilation_cache_dir:  # run by hand; under pytest: the session's cache
+        jax.config.update("jax_compilation_cache_dir", os.path.join(out, "jax_cache"))
+        jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
+        jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
     logs = {}
 
     def sweep_(name, words, env=None, expect=0, out_name=None):
@@ -259,22 +256,17 @@ def _child(out: str) -> None:
     shutil.copytree(os.path.join(out, "hosts"), os.path.join(out, "hosts_after_host1"))
     sweep_("host0", [], {runner.PROCESS_ENV: "0/2"}, out_name="hosts")
 
-    # the compiled program itself: 8 padded runs on 4 devices, no communication
-    from mmpo_jax.config import default_hparams, default_static
-    from mmpo_jax.train import make_trainer
-    st = default_static("mmpo", "point_mass", total_steps=512, steps_per_iter=128, num_envs=8,
-                        minibatch_size=32, epochs=2)
-    tr = make_trainer(st)
-    sh = sharding.runs_sharding(sharding.runs_mesh(jax.devices()))
-    hp = runner._stack_hparams([default_hparams("mmpo").to_dict()] * 6)
-    hp, keys = jax.device_put(sharding.pad((hp, runner._seed_keys(list(range(6)), 0)), 4), sh)
-    states = jax.device_put(jax.jit(jax.vmap(tr.init))(*jax.device_get((hp, keys))), sh)  # see runner.run_job
-    fn = jax.jit(jax.vmap(lambda s, h: tr.run(s, h, 1)), in_shardings=(sh, sh), out_shardings=sh)
-    compiled = fn.lower(states, hp).compile()
-    hlo = sharding.check_split(compiled, sh)
-    new_states, _ = compiled(states, hp)
+    # the compiled program itself (the "shard" sweep's chunk of 2 iterations, from the cache): 8
+    # padded runs on 4 devices, no communication
+    from mmpo_jax import api
+    spec = sweep.parse(TINY + ["out=unused"])
+    program = api.plan(spec.static_config(spec.groups[0], "point_mass"), spec.groups[0].points, spec.seeds)
+    states = api.init_state(program)
+    compiled = api._chunk_fn(program, 2).lower(states, program.hparams).compile()
+    hlo = sharding.check_split(compiled, program.sharding)
+    new_states, _ = compiled(states, program.hparams)
     hlo["shard_rows"] = [s.data.shape[0] for s in jax.tree.leaves(new_states)[0].addressable_shards]
-    control = jax.jit(lambda x: x.sum(0), in_shardings=sh).lower(hp.lr).compile()
+    control = jax.jit(lambda x: x.sum(0), in_shardings=program.sharding).lower(program.hparams.lr).compile()
 
     with open(os.path.join(out, "facts.json"), "w") as f:
         json.dump({"devices": jax.device_count(), "hlo": hlo, "logs": logs, "checkpoint_shape": shape,

@@ -11,17 +11,13 @@ import pytest
 
 from experiments import presets, report, sweep
 from experiments.files import load_npz
+from tests import toy
 
 # orbax's background threads may outlive a closed asyncio loop at interpreter exit; harmless
 pytestmark = pytest.mark.filterwarnings("ignore::pytest.PytestUnraisableExceptionWarning")
 
-# compiled programs are reused between this module's sweeps (each builds a fresh trainer) through
-# conftest's session compilation cache
-
-
-# a tiny MMPO problem on the toy task: 4 iterations of 128 steps, 2 epochs of 4 minibatches
-TINY = ["env=point_mass", "total_steps=512", "steps_per_iter=128", "num_envs=8", "minibatch_size=32",
-        "epochs=2", "eval_episodes=2", "checkpoint_every=2", "progress=on"]
+# the shared tiny sweep (tests/toy.py): its programs come from conftest's compilation cache
+TINY = toy.SWEEP + ["progress=on"]
 
 
 def _listing(root):
@@ -192,7 +188,7 @@ def test_tiny_sweep_files_report_resume_and_nan(tmp_path, monkeypatch, capsys):
 @pytest.mark.slow
 def test_corrupt_checkpoint_exit_2(tmp_path, monkeypatch, capsys):
     monkeypatch.setenv("MMPO_SWEEP_STOP_AFTER_CHUNKS", "1")
-    out, code = _run(tmp_path, "run", ["seeds=1"][:0])
+    out, code = _run(tmp_path, "run", toy.GRID[:1])  # the shared 2 x 2 MMPO program
     assert code == 130
     monkeypatch.delenv("MMPO_SWEEP_STOP_AFTER_CHUNKS")
     ck = os.path.join(out, "checkpoints", "point_mass__mmpo", "2")
@@ -203,13 +199,13 @@ def test_corrupt_checkpoint_exit_2(tmp_path, monkeypatch, capsys):
                     fh.write(b"not a checkpoint")
     before = _listing(out)
     with pytest.raises(SystemExit) as e:
-        _run(tmp_path, "run")
+        _run(tmp_path, "run", toy.GRID[:1])
     assert e.value.code == 2
     assert "unreadable" in capsys.readouterr().err
     assert _listing(out) == before
     shutil.rmtree(os.path.join(ck, "meta"))
     with pytest.raises(SystemExit) as e:
-        _run(tmp_path, "run")
+        _run(tmp_path, "run", toy.GRID[:1])
     assert e.value.code == 2
 
 

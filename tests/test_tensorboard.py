@@ -9,25 +9,12 @@ import pytest
 from experiments import runner, sweep, tensorboard
 from experiments.files import load_npz
 
-# 4 iterations of 128 steps in chunks of 2; two configurations x two seeds
-TINY = ["env=point_mass", "total_steps=512", "steps_per_iter=128", "num_envs=8", "minibatch_size=32",
-        "epochs=2", "eval_episodes=2", "checkpoint_every=2", "progress=off", "seeds=2", "eps=0.01,0.02"]
+from tests import toy
+
+# the shared tiny sweep (tests/toy.py): 4 iterations of 128 steps in chunks of 2; two configurations
+# x two seeds (its programs come from conftest's compilation cache)
+TINY = toy.TINY + ["progress=off"]
 LABELS = ["MMPO_eps=0.01", "MMPO_eps=0.02"]
-
-
-@pytest.fixture(autouse=True, scope="module")
-def _compilation_cache(tmp_path_factory):
-    """Reuse compiled programs between this module's sweeps."""
-    import jax
-    names = ("jax_compilation_cache_dir", "jax_persistent_cache_min_compile_time_secs",
-             "jax_persistent_cache_min_entry_size_bytes")
-    old = {n: getattr(jax.config, n) for n in names}
-    jax.config.update("jax_compilation_cache_dir", str(tmp_path_factory.mktemp("jax_cache")))
-    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
-    jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
-    yield
-    for n, v in old.items():
-        jax.config.update(n, v)
 
 
 def test_slugs_and_run_dirs():

@@ -15,12 +15,9 @@ from mmpo_jax import config, divergences, losses, rollout
 from mmpo_jax.algorithms import base, mmpo
 from mmpo_jax.envs import make as make_env
 from mmpo_jax.networks import make_networks
-from mmpo_jax.train import make_train, make_trainer
+from mmpo_jax.train import make_trainer
 
-
-def toy_static(algo="mmpo", **kw):
-    shapes = dict(num_envs=8, steps_per_iter=256, minibatch_size=64, epochs=2, total_steps=3 * 256)
-    return config.default_static(algo, "point_mass", **{**shapes, **kw})
+from tests.toy import grid_fn, toy_static
 
 
 # ------------------------------------------------------------------------- learning-rate schedule
@@ -81,28 +78,22 @@ def test_decay_at_progress_p_equals_a_constant_lr_scaled_by_1_minus_p():
 
 @pytest.mark.slow
 def test_both_schedules_and_both_kl_directions_run_in_one_compiled_program():
-    static = toy_static()
-    traces = []
-    train = make_train(static)
-
-    def counted(hp, key):
-        traces.append(1)
-        return train(hp, key)
-
-    grid = [config.default_hparams("mmpo", eps=1e-3, lr_decay=d, kl_direction=k).as_arrays()
-            for d in (0.0, 1.0) for k in (0.0, 1.0)]
-    hps = jax.tree.map(lambda *x: jnp.stack(x), *grid)
-    fn = jax.jit(jax.vmap(counted, (0, None)))
-    _, m = fn(hps, jax.random.PRNGKey(3))
-    _, m2 = fn(hps, jax.random.PRNGKey(4))
+    """The grid program of tests/test_train.py (2 configs x 2 seeds): lr_decay 0 and 1 in one call
+    per KL direction, one trace for both calls."""
+    fn, traces = grid_fn(toy_static())
+    keys = jnp.stack([jax.random.PRNGKey(3), jax.random.PRNGKey(4)])
+    kl = {}
+    for k in (0.0, 1.0):
+        grid = [config.default_hparams("mmpo", eps=1e-3, lr_decay=d, kl_direction=k).as_arrays() for d in (0.0, 1.0)]
+        _, m = fn(jax.tree.map(lambda *x: jnp.stack(x), *grid), keys)
+        kl[k] = np.asarray(m["kl"])  # [2 schedules, 2 seeds, 3 iterations]
+        assert np.isfinite(kl[k]).all()
     assert len(traces) == 1
-    kl = np.asarray(m["kl"])  # [4 points, 3 iterations]
-    # the first iteration's rollout is the same for all (same key, same initial policy); the schedule
-    # changes nothing at progress 0, so the two schedules agree there for each direction
-    np.testing.assert_allclose(kl[0, 0], kl[2, 0], rtol=1e-5)
-    np.testing.assert_allclose(kl[1, 0], kl[3, 0], rtol=1e-5)
-    assert not np.allclose(kl[0, 1:], kl[2, 1:])  # ... and differ afterwards
-    assert np.isfinite(np.asarray(m2["kl"])).all()
+    for k in (0.0, 1.0):
+        # the first iteration's rollout is the same for both schedules (same key, same initial
+        # policy); the schedule changes nothing at progress 0, so they agree there
+        np.testing.assert_allclose(kl[k][0, :, 0], kl[k][1, :, 0], rtol=1e-5)
+    assert not np.allclose(kl[0.0][0, 0, 1:], kl[0.0][1, 0, 1:])  # ... and differ afterwards
 
 
 # ------------------------------------------------------------------------------ KL ramp direction

@@ -9,17 +9,12 @@ import pytest
 from mmpo_jax import config
 from mmpo_jax.train import make_train, make_trainer
 
+from tests.toy import grid_fn, seeds_fn, toy_static
+
 # vmapped and unvmapped programs batch their matmuls differently; after a few iterations of
 # training the float32 results agree to about 1e-5 relative. We allow 1e-3 relative / 1e-4 absolute.
 RTOL, ATOL = 1e-3, 1e-4
 COMPARED = ("episode_return", "entropy", "kl", "loss_value")
-
-
-def toy_static(algo="mmpo", **kw):
-    base = dict(num_envs=8, steps_per_iter=256, minibatch_size=64, epochs=2, total_steps=3 * 256,
-                value_minibatch=64, value_epochs=2)
-    base.update(kw)
-    return config.default_static(algo, "point_mass", **base)
 
 
 def stack(trees):
@@ -37,9 +32,9 @@ def test_vmap_over_seeds_equals_separate_runs():
     static = toy_static()
     train = jax.jit(make_train(static))
     hp = config.default_hparams("mmpo").as_arrays()
-    keys = jax.random.split(jax.random.PRNGKey(0), 3)
-    _, batched = jax.jit(jax.vmap(make_train(static), (None, 0)))(hp, keys)
-    for i in range(3):
+    keys = jax.random.split(jax.random.PRNGKey(0), 2)
+    _, batched = seeds_fn(static)(hp, keys)  # the program of the grid test's separate runs
+    for i in range(2):
         _, single = train(hp, keys[i])
         assert_metrics_close(jax.tree.map(lambda x: x[i], batched), single)
     # and the seeds really differ
@@ -50,22 +45,15 @@ def test_vmap_over_seeds_equals_separate_runs():
 @pytest.mark.slow
 def test_vmap_over_grid_equals_separate_runs_and_compiles_once():
     static = toy_static()
-    traces = []
-    train = make_train(static)
-
-    def counted(hp, key):
-        traces.append(1)
-        return train(hp, key)
-
-    grid_fn = jax.jit(jax.vmap(jax.vmap(counted, (None, 0)), (0, None)))
+    fn, traces = grid_fn(static)
     hps = [config.default_hparams("mmpo", eps=e).as_arrays() for e in (1e-5, 0.05)]
     keys = jax.random.split(jax.random.PRNGKey(1), 2)
-    _, grid = grid_fn(stack(hps), keys)
+    _, grid = fn(stack(hps), keys)
     assert len(traces) == 1
     # a different grid of the same shape reuses the compiled program
-    grid_fn(stack([config.default_hparams("mmpo", eps=e, beta=-0.01).as_arrays() for e in (0.01, 0.02)]), keys)
+    fn(stack([config.default_hparams("mmpo", eps=e, beta=-0.01).as_arrays() for e in (0.01, 0.02)]), keys)
     assert len(traces) == 1
-    single_fn = jax.jit(jax.vmap(train, (None, 0)))
+    single_fn = seeds_fn(static)
     for i, hp in enumerate(hps):
         _, sep = single_fn(hp, keys)
         assert_metrics_close(jax.tree.map(lambda x: x[i], grid), sep)
@@ -82,8 +70,8 @@ def test_chunked_run_equals_one_run():
     run = jax.jit(t.run, static_argnums=2)
     s0 = t.init(hp, jax.random.PRNGKey(2))
     s_full, m_full = run(s0, hp, 4)
-    s_a, m_a = run(s0, hp, 1)
-    s_b, m_b = run(s_a, hp, 3)
+    s_a, m_a = run(s0, hp, 2)  # two chunks of one program
+    s_b, m_b = run(s_a, hp, 2)
     joined = jax.tree.map(lambda a, b: jnp.concatenate([a, b]), m_a, m_b)
     for k in m_full:
         np.testing.assert_array_equal(np.asarray(m_full[k]), np.asarray(joined[k]), err_msg=k)

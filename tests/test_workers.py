@@ -13,11 +13,11 @@ import pytest
 from experiments import runner, sweep, worker_child, workers
 from experiments.files import load_npz
 
-ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-# two algorithm groups (two pieces) on the toy task: 4 iterations of 128 steps, a checkpoint every 2
-TINY = ["env=point_mass", "algo=mmpo,ppo", "total_steps=512", "steps_per_iter=128", "num_envs=8",
-        "minibatch_size=32", "epochs=2", "eval_episodes=2", "checkpoint_every=2", "seeds=2",
-        "tensorboard=off", "progress=on"]
+from tests import toy
+
+# two algorithm groups (two pieces) of the shared tiny sweep (tests/toy.py): 4 iterations of 128 steps,
+# a checkpoint every 2; 4 seeds, so the MMPO group is the 4-run program the other sweep tests compile
+TINY = toy.SWEEP + ["algo=mmpo,ppo", "seeds=4", "tensorboard=off", "progress=on"]
 SCORES = ("sampled", "mean_action", "nan", "nan_iteration", "labels", "points", "seeds")
 
 
@@ -136,15 +136,11 @@ def test_interrupt_reaches_every_worker_and_starts_no_more(monkeypatch, capsys):
 # ------------------------------------------------------------------------------------ end to end
 
 @pytest.fixture(scope="module")
-def cli(tmp_path_factory):
-    """`python -m experiments.sweep TINY words` in a shared folder, all runs sharing one JAX
-    compilation cache (the same programs compile once)."""
+def cli(tmp_path_factory, child_env):
+    """`python -m experiments.sweep TINY words` in a shared folder, every run (and its workers) with
+    the session's compilation cache (the same programs compile once)."""
     root = tmp_path_factory.mktemp("workers")
-    env = dict(os.environ, PYTHONPATH=ROOT + os.pathsep + os.environ.get("PYTHONPATH", ""), JAX_PLATFORMS="cpu",
-               JAX_COMPILATION_CACHE_DIR=str(root / "jax_cache"), JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS="0",
-               JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES="0")
-    for k in (runner.STOP_ENV, runner.PROCESS_ENV, workers.PIECE_STOP_ENV):
-        env.pop(k, None)
+    env = child_env({"JAX_PLATFORMS": "cpu"})
 
     def run(words, extra_env=None):
         return subprocess.run([sys.executable, "-m", "experiments.sweep", *TINY, *words], cwd=root,
