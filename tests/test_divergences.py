@@ -244,7 +244,7 @@ def test_gaussian_alpha_divergence_product_form(a):
         expected = (1.0 - np.prod(integrals)) / (a * (1 - a))
     with jax.enable_x64(True):
         c = np.array(ps, np.float64)
-        got = dv.gaussian_alpha_divergence(c[:, 0], np.log(c[:, 1]), c[:, 2], np.log(c[:, 3]), a)
+        got = gad_jit(c[:, 0], np.log(c[:, 1]), c[:, 2], np.log(c[:, 3]), a)  # one float64 compile
         np.testing.assert_allclose(got, expected, rtol=1e-8)
 
 
@@ -253,8 +253,8 @@ def _d_from_old(theta, a):
     return dv.gaussian_alpha_divergence(m0, ls0, theta[:2], theta[2:], a)
 
 
-_fisher_grad = jax.jit(jax.grad(_d_from_old))
-_fisher_hess = jax.jit(jax.hessian(_d_from_old))
+# gradient and Hessian in one program, compiled once (alpha is traced)
+_fisher = jax.jit(lambda theta, a: (jax.grad(_d_from_old)(theta, a), jax.hessian(_d_from_old)(theta, a)))
 
 
 @pytest.mark.parametrize("a", [-4.0, 0.0, 0.5, 1.0, 5.0])
@@ -262,9 +262,10 @@ def test_gaussian_alpha_divergence_hessian_is_fisher(a):
     # d^2/dtheta^2 D_a(p_old || p_theta) at theta = old equals the Fisher diag(1/s^2, 2) per dim.
     m0, ls0 = jnp.array([0.3, -0.2]), jnp.array([0.1, -0.4])
     theta0 = jnp.concatenate([m0, ls0])
-    np.testing.assert_allclose(_fisher_grad(theta0, a), 0.0, atol=1e-6)
+    grad, hess = _fisher(theta0, a)
+    np.testing.assert_allclose(grad, 0.0, atol=1e-6)
     fisher = jnp.diag(jnp.concatenate([jnp.exp(-2 * ls0), jnp.array([2.0, 2.0])]))
-    np.testing.assert_allclose(_fisher_hess(theta0, a), fisher, rtol=1e-4, atol=1e-5)
+    np.testing.assert_allclose(hess, fisher, rtol=1e-4, atol=1e-5)
 
 
 # ---------------------------------------------------------------- sampled estimator
