@@ -217,6 +217,23 @@ def normalized_rows(data, rows=None) -> list[dict[str, Any]]:
     return out
 
 
+def thesis_agreement(norm: list[dict[str, Any]]) -> dict[str, Any] | None:
+    """The normalised averages of `normalized_rows` against the thesis' (Table 3.3): Spearman's rank
+    correlation over the configurations both have, the two ranges, and how many of ours lie inside
+    the thesis' range. None with fewer than 3 such configurations."""
+    from scipy.stats import spearmanr
+
+    pairs = [(n["average_sampled"], n["thesis"]) for n in norm
+             if math.isfinite(n["average_sampled"]) and math.isfinite(n["thesis"])]
+    if len(pairs) < 3:
+        return None
+    ours, thesis = np.array(pairs).T
+    rho = spearmanr(ours, thesis).statistic
+    inside = int(np.sum((ours >= thesis.min()) & (ours <= thesis.max())))
+    return {"n": len(pairs), "spearman": float(rho), "ours": (float(ours.min()), float(ours.max())),
+            "thesis": (float(thesis.min()), float(thesis.max())), "inside": inside}
+
+
 def bootstrap_normalized(data, resamples: int = 2000, seed: int = 0, level: float = 0.9) -> dict[str, dict]:
     """How certain the Table 3.3-style averages are: resample each configuration's finite seeds on each
     task with replacement, recompute every task's best and the averages, `resamples` times.
@@ -394,6 +411,12 @@ def summary_markdown(data, rows=None, boot=None) -> str:
                          f"{_num(boot[n['label']]['p_best'], 2)} | {_num(n['average_mean_action'])} |"
                          + (f" {_num(n['thesis'])} |" if has_ref else ""))
         lines.append("")
+        agree = thesis_agreement(norm)
+        if agree:
+            lines += [f"Against the thesis ({agree['n']} configurations): Spearman rank correlation "
+                      f"{agree['spearman']:+.2f}; averages here {_num(agree['ours'][0])} to {_num(agree['ours'][1])}, "
+                      f"the thesis' {_num(agree['thesis'][0])} to {_num(agree['thesis'][1])}; "
+                      f"{agree['inside']} of {agree['n']} inside the thesis' range.", ""]
     bad = [r for r in rows if r["nan_seeds"]]
     lines += ["## Non-finite runs", ""]
     if bad:

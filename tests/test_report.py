@@ -258,3 +258,16 @@ def test_noninferiority_verdicts_and_cli(tmp_path, capsys):
     assert report.main([better, "--baseline", base]) == 0
     with pytest.raises(FileNotFoundError, match="no metrics.npz"):
         report.load([base])  # ... but the tables and plots need them
+
+
+def test_thesis_agreement_rank_correlation_ranges_and_inside_count():
+    def norm(pairs):
+        return [{"average_sampled": a, "thesis": t} for a, t in pairs]
+
+    same_order = report.thesis_agreement(norm([(0.5, 0.85), (0.6, 0.88), (0.9, 0.90), (0.95, 0.92)]))
+    assert same_order["n"] == 4 and same_order["spearman"] == pytest.approx(1.0)
+    assert same_order["ours"] == (0.5, 0.95) and same_order["thesis"] == (0.85, 0.92)
+    assert same_order["inside"] == 1  # only 0.9 lies in [0.85, 0.92]
+    reversed_ = report.thesis_agreement(norm([(0.9, 0.85), (0.8, 0.88), (0.7, 0.90), (math.nan, 0.7)]))
+    assert reversed_["n"] == 3 and reversed_["spearman"] == pytest.approx(-1.0)  # the NaN row is left out
+    assert report.thesis_agreement(norm([(0.9, 0.85), (0.8, math.nan)])) is None
