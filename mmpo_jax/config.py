@@ -34,9 +34,11 @@ ACTION_BOUNDS = ("clip", "simulator")
 ACTIVATIONS = ("relu", "tanh")
 MEAN_OUTPUTS = ("linear", "tanh")
 DATA_HANDLING = ("vecnormalize", "ppo1")
+INTEGRATORS = ("euler", "rk4")  # envs.INTEGRATORS
 # StaticConfig fields added after runs were first checkpointed, with the value those runs implicitly had.
 ADDED_FIELDS = {"action_bounds": "clip", "learner_unroll": 1, "solver_iterations": None, "activation": "relu",
-                "mean_output": "linear", "data": "vecnormalize", "value_clip": True}
+                "mean_output": "linear", "data": "vecnormalize", "value_clip": True,
+                "integrator": "euler"}
 
 
 def _key(kind: str, choices: tuple[str, ...] = ()):
@@ -88,6 +90,9 @@ class StaticConfig:
       solver_iterations: MJX's constraint-solver iteration cap (`envs.make`'s `solver_iterations`;
         None: the library's, envs.DEFAULT_SOLVER_ITERATIONS where the task has one, else brax's).
         Not allowed for the toy task, which has no solver.
+      integrator: MuJoCo's time integrator (`envs.make`'s `integrator`): "euler" (brax's models of the
+        seven tasks) or "rk4" (gym's -v2 XMLs of Hopper and Walker2d, which brax's copies dropped).
+        Only "euler" for the toy task.
     """
 
     algo: str = "mmpo"
@@ -116,6 +121,7 @@ class StaticConfig:
     mean_output: str = _key("choice", MEAN_OUTPUTS)("linear")
     data: str = _key("choice", DATA_HANDLING)("vecnormalize")
     value_clip: bool = _key("bool")(True)
+    integrator: str = _key("choice", INTEGRATORS)("euler")
 
     @property
     def obs_clip(self) -> float:
@@ -301,6 +307,9 @@ def validate_static(cfg: StaticConfig) -> None:
         if cfg.task in envs.TOY_NAMES:
             raise ConfigError(f"solver_iterations={cfg.solver_iterations} is not valid for task {cfg.task!r}, "
                               f"which has no physics solver; valid choices: None, or a task of {', '.join(envs.NAMES)}")
+    if cfg.integrator != "euler" and cfg.task in envs.TOY_NAMES:
+        raise ConfigError(f"integrator={cfg.integrator!r} is not valid for task {cfg.task!r}, which has no "
+                          f"physics integrator; valid choices: euler, or a task of {', '.join(envs.NAMES)}")
     for name, (kind, choices) in STATIC_KEYS.items():
         if kind == "choice" and getattr(cfg, name) not in choices:
             raise ConfigError(f"{name}={getattr(cfg, name)!r}; valid choices: {', '.join(choices)}")

@@ -29,6 +29,9 @@ Conventions:
   `ls_iterations=DEFAULT_LS_ITERATIONS` (8): same trajectories, a fraction of the step latency;
   and DEFAULT_SOLVER_ITERATIONS's caps on IP (1), Reacher (2) and Swimmer (3), which stop the batch
   waiting for the few envs a trained policy drives into joint limits.
+- Integrator (`integrator=`): brax's models integrate with MuJoCo's semi-implicit Euler ("euler",
+  the default); "rk4" sets MuJoCo's fourth-order Runge-Kutta, which gym's -v2 XMLs of Hopper and
+  Walker2d use (brax's copies of those XMLs note that they removed it).
 - MJX's dense Cholesky factor and solves (`cholesky=`): `mmpo_jax.small_linalg`'s unrolled
   elementwise version ("unrolled") or jax.scipy.linalg's ("jax": LAPACK on CPU, cuSOLVER / cuBLAS
   batched calls on GPU). `DEFAULT_CHOLESKY` picks per task from GPU measurements ("unrolled" on six
@@ -243,11 +246,16 @@ def batched_step(env: "Env"):
     return step
 
 
-def _set_solver_options(brax_env, solver_iterations, ls_iterations):
-    """Replace the MJX model's opt.iterations / opt.ls_iterations (None keeps brax's value).
-    Returns brax's own opt.iterations (what a checkpoint's env identity is compared against)."""
+def _set_solver_options(brax_env, solver_iterations, ls_iterations, integrator="euler"):
+    """Replace the MJX model's opt.iterations / opt.ls_iterations (None keeps brax's value) and its
+    opt.integrator (INTEGRATORS). Returns brax's own opt.iterations (what a checkpoint's env identity
+    is compared against)."""
+    from mujoco import mjx
+
     brax_iterations = int(brax_env.sys.opt.iterations)
     changes = {}
+    if integrator == "rk4":
+        changes["integrator"] = mjx.IntegratorType.RK4
     if solver_iterations is not None:
         changes["iterations"] = int(solver_iterations)
     if ls_iterations is not None:
@@ -365,6 +373,8 @@ where it takes 2-5 iterations; the caps remove that wait. The evidence:
 
 
 CHOLESKY_CHOICES = ("jax", "unrolled")
+INTEGRATORS = ("euler", "rk4")
+"""`make(name, integrator=...)`: MuJoCo's semi-implicit Euler (brax's models; the default) or RK4."""
 
 DEFAULT_CHOLESKY = {name: "unrolled" for name in NAMES} | {"halfcheetah": "jax", "point_mass": "jax"}
 """`make`'s per-task `cholesky` when the argument is None.
@@ -390,7 +400,8 @@ def for_static(static) -> Env:
     (`episode_length`) and MJX solver iteration cap (`solver_iterations`; None: `make`'s default,
     DEFAULT_SOLVER_ITERATIONS or brax's)."""
     solver = "default" if static.solver_iterations is None else static.solver_iterations
-    return make(static.task, episode_length=static.episode_length, solver_iterations=solver)
+    return make(static.task, episode_length=static.episode_length, solver_iterations=solver,
+                integrator=static.integrator)
 
 
 def make(
@@ -399,6 +410,7 @@ def make(
     solver_iterations: int | str | None = "default",
     ls_iterations: int | None = DEFAULT_LS_ITERATIONS,
     cholesky: str | None = None,
+    integrator: str = "euler",
     **options,
 ) -> Env:
     """Build a task by name (NAMES or TOY_NAMES).
@@ -412,6 +424,10 @@ def make(
       on CPU, cuSOLVER / cuBLAS batched calls on GPU) or "unrolled" (`mmpo_jax.small_linalg`: the
       same factorisation as fused elementwise arithmetic); None: DEFAULT_CHOLESKY[name]
       (`resolve_cholesky`).
+    integrator: MuJoCo's time integrator, one of INTEGRATORS: "euler" (the semi-implicit Euler of
+      brax's models, all seven tasks) or "rk4" (fourth-order Runge-Kutta, as gym's -v2 XMLs of Hopper
+      and Walker2d set it; brax's copies of them dropped it). About four dynamics evaluations per
+      physics step instead of one. Only "euler" for the toy.
     options: passed to the brax environment's constructor (e.g. reset_noise_scale) or to
       `PointMass` (speed, action_cost, terminate_distance).
     """
@@ -421,6 +437,8 @@ def make(
     if length < 1:
         raise ValueError(f"episode_length must be >= 1, got {length}")
     cholesky = resolve_cholesky(name, cholesky)
+    if integrator not in INTEGRATORS:
+        raise ValueError(f"unknown integrator={integrator!r}; valid choices: {', '.join(INTEGRATORS)}")
     if solver_iterations == "default":
         solver_iterations = DEFAULT_SOLVER_ITERATIONS.get(name)
     elif solver_iterations is not None and (isinstance(solver_iterations, str) or solver_iterations < 1
@@ -428,8 +446,10 @@ def make(
         raise ValueError(f"solver_iterations={solver_iterations!r}; valid choices: 'default', None "
                          "(brax's value) or an integer >= 1")
     if name == "point_mass":
-        if solver_iterations is not None or ls_iterations not in (None, DEFAULT_LS_ITERATIONS):
-            raise ValueError("point_mass has no physics solver options")
+        if solver_iterations is not None or ls_iterations not in (None, DEFAULT_LS_ITERATIONS) \
+                or integrator != "euler":
+            raise ValueError("point_mass has no physics solver options (solver_iterations, ls_iterations, "
+                             "integrator)")
         return PointMass(episode_length=length, **options)
     if name == "swimmer":
         brax_env = _mjx_swimmer_class()(**options)
@@ -438,5 +458,5 @@ def make(
         from brax import envs as brax_envs
 
         brax_env = brax_envs.get_environment(name, backend="mjx", **options)
-    brax_iterations = _set_solver_options(brax_env, solver_iterations, ls_iterations)
+    brax_iterations = _set_solver_options(brax_env, solver_iterations, ls_iterations, integrator)
     return BraxEnv(name, brax_env, length, cholesky, brax_iterations)

@@ -7,6 +7,7 @@ the results (`experiments.bench.results`). Bad input exits with status 2, before
     python -m experiments.bench table3_4 tasks=all concurrency=7 mps=1
     python -m experiments.bench solver tasks=hopper,halfcheetah ls_iterations=8 batch=8 steps=150
     python -m experiments.bench cholesky tasks=all batch=8 steps=300
+    python -m experiments.bench integrator tasks=hopper,walker2d batch=8 steps=300
 """
 
 from __future__ import annotations
@@ -20,17 +21,18 @@ import jax
 
 from experiments.bench import procs
 from experiments.bench.common import Budget, card_name, install_compile_counter
-from experiments.bench.flags import parse_flags
+from experiments.bench.flags import ALONE, parse_flags
 from mmpo_jax import xla_flags
 
 
 def _alone(mode, flags, words):
-    """raw / solver / cholesky: their own Recorder file."""
+    """raw / solver / cholesky / integrator: their own Recorder file."""
     from experiments.bench import raw, solver
     from experiments.bench.results import Recorder
 
     run, table = {"raw": (raw.run_raw, raw.raw_table), "solver": (solver.run_solver, solver.solver_table),
-                  "cholesky": (solver.run_cholesky, solver.cholesky_table)}[mode]
+                  "cholesky": (solver.run_cholesky, solver.cholesky_table),
+                  "integrator": (solver.run_integrator, solver.integrator_table)}[mode]
     rec = Recorder(flags["out"], mode, flags, card_name(), table)
     if mode == "raw" and int(flags["procs"]) > 1 and not flags["_sync"]:
         procs.merge_raw_children(procs.run_children("raw", flags, words)[0], rec)
@@ -82,7 +84,7 @@ def main(argv=None):
     elif int(flags["procs"]) > 1 or "table3_4" in modes:
         os.environ.setdefault("XLA_PYTHON_CLIENT_PREALLOCATE", "false")  # the children need the memory
     print(f"jax {jax.__version__} on {jax.devices()[0].device_kind} ({jax.devices()[0].platform})", flush=True)
-    if modes[0] in ("raw", "solver", "cholesky"):
+    if modes[0] in ALONE:
         _alone(modes[0], flags, words)
         return
     _joined(modes, flags, words)

@@ -37,7 +37,7 @@ def environment_info(flags):
 
 
 def make_env(task, ls_iterations=envs.DEFAULT_LS_ITERATIONS, solver_iterations="default", disable="none",
-             cholesky=None, episode_length=None):
+             cholesky=None, episode_length=None, integrator="euler"):
     """envs.make with solver options (the toy takes none). `disable` ('none' or '+'-joined MJX
     DisableBit names, e.g. 'contact' or 'constraint') switches physics parts off: a diagnostic of
     where a step's time goes, no longer the task."""
@@ -46,7 +46,7 @@ def make_env(task, ls_iterations=envs.DEFAULT_LS_ITERATIONS, solver_iterations="
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         env = envs.make(task, episode_length=episode_length, ls_iterations=ls_iterations,
-                        solver_iterations=solver_iterations, cholesky=cholesky)
+                        solver_iterations=solver_iterations, cholesky=cholesky, integrator=integrator)
     if disable != "none":
         from mujoco import mjx
 

@@ -24,7 +24,7 @@ Flags of every mode
 raw: batches (comma list; with order=batch_outer every task gets the first size before any task
   gets the second, order=task_outer loops tasks outermost), disable (`none`; comma list of '+'-joined
   MJX DisableBit names, e.g. `none,contact,constraint`: a diagnostic of where a step's time goes).
-solver / cholesky: batch (8), perturb (cholesky; 1e-6: the action change of its yardstick row),
+solver / cholesky / integrator: batch (8), perturb (cholesky, integrator; 1e-6: the action change of its yardstick row),
   solver_actions (`uniform`, or `policy`: the actions an MMPO policy trained for solver_train_iters
   (4) iterations took closed-loop, replayed under every setting).
 train: algo (mmpo), runs (12; mmpo alternates Table 3.4's two points), num_envs (16), iterations
@@ -71,8 +71,8 @@ DEFAULTS = {
     "_sync": "", "_procs": "0", "_index": "0",
 }
 
-MODES = ("raw", "solver", "cholesky", "train", "brax_ppo", "ours_ppo", "table3_4")
-ALONE = ("raw", "solver", "cholesky")
+MODES = ("raw", "solver", "cholesky", "integrator", "train", "brax_ppo", "ours_ppo", "table3_4")
+ALONE = ("raw", "solver", "cholesky", "integrator")
 """Modes that run alone (their own results file); the others join with commas in one process."""
 
 RAW_ACTIONS = ("uniform", "normal")

@@ -11,6 +11,9 @@ reaches.
 `cholesky` mode: the library's solver defaults with `cholesky=jax` (the baseline), `unrolled`, and
 `jax` again with every action moved by `perturb`: the yardstick of how far a rounding-sized change
 carries in that task (chaotic tasks drift apart under either).
+
+`integrator` mode: the same comparison for `integrator=euler` (the baseline, brax's models), `rk4`,
+and `euler` under `perturb`.
 """
 
 from __future__ import annotations
@@ -142,37 +145,63 @@ def run_solver(flags, rec):
                   f"max|dq| {row['max_abs_dq']:.3g}", flush=True)
 
 
-def run_cholesky(flags, rec):
-    """envs.make's two Cholesky choices on the same actions and initial states (library solver
-    defaults), and `jax` under a `perturb`-sized change of the actions as the yardstick."""
-    batch, steps, seed, repeats = _sizes(flags)
-    tasks, perturb = task_list(flags["tasks"]), float(flags["perturb"])
+def _mjx_tasks(flags, mode):
+    tasks = task_list(flags["tasks"])
     toys = [t for t in tasks if t not in envs.NAMES]
     if toys:
-        raise SystemExit(f"cholesky mode compares MJX tasks; {toys} not in envs.NAMES={envs.NAMES}")
-    for task in tasks:
+        raise SystemExit(f"{mode} mode compares MJX tasks; {toys} not in envs.NAMES={envs.NAMES}")
+    return tasks
+
+
+def _compare_choices(flags, rec, key, choices, default_of):
+    """Rows for `key` = each of `choices` (the first is the baseline), then the baseline with every
+    action moved by `perturb`, on the same actions and initial states (library solver defaults)."""
+    batch, steps, seed, repeats = _sizes(flags)
+    perturb = float(flags["perturb"])
+    for task in _mjx_tasks(flags, key):
         base = None
-        for chol, dx in (("jax", 0.0), ("unrolled", 0.0), ("jax", perturb)):
-            row, out = compare_row(make_env(task, cholesky=chol), batch, steps, seed, repeats, base, dx)
+        for value, dx in [(c, 0.0) for c in choices] + [(choices[0], perturb)]:
+            row, out = compare_row(make_env(task, **{key: value}), batch, steps, seed, repeats, base, dx)
             base = out if base is None else base
-            row.update(task=task, cholesky=chol, perturb=dx, default=envs.DEFAULT_CHOLESKY[task])
+            row.update(task=task, perturb=dx, default=default_of(task), **{key: value})
             rec.add(row)
-            print(f"{task:26s} {chol:9s} perturb {dx:<7g} {row['step_latency_ms']:8.3f} ms/step  "
+            print(f"{task:26s} {value:9s} perturb {dx:<7g} {row['step_latency_ms']:8.3f} ms/step  "
                   f"max|dq| {row['max_abs_dq']:.3g}  max|dR| {row['max_abs_dreturn']:.3g}", flush=True)
 
 
-def cholesky_table(rows):
-    lines = ["| task | cholesky | actions | ms/step | mean return | max abs dq vs jax | max abs d(return) "
+def run_cholesky(flags, rec):
+    """envs.make's two Cholesky choices, and `jax` under a `perturb`-sized change of the actions as
+    the yardstick."""
+    _compare_choices(flags, rec, "cholesky", ("jax", "unrolled"), envs.DEFAULT_CHOLESKY.get)
+
+
+def run_integrator(flags, rec):
+    """envs.make's integrators (Euler, brax's models, the baseline; RK4, gym's -v2 Hopper and
+    Walker2d), and Euler under a `perturb`-sized change of the actions as the yardstick."""
+    _compare_choices(flags, rec, "integrator", envs.INTEGRATORS, lambda task: envs.INTEGRATORS[0])
+
+
+def choices_table(rows, key="cholesky"):
+    base = rows[0][key] if rows else ""
+    lines = [f"| task | {key} | actions | ms/step | mean return | max abs dq vs {base} | max abs d(return) "
              "| max rel d(return) | first step with dq > 1e-6 | default |",
              "|---|---|---|---:|---:|---:|---:|---:|---:|---|"]
     for r in rows:
         acts = "same" if not r["perturb"] else f"+{r['perturb']:g}"
         rel, first = r.get("max_rel_dreturn"), r.get("first_step_diverging")
-        lines.append(f"| {r['task']} | {r['cholesky']} | {acts} | {r['step_latency_ms']:.3f} | "
+        lines.append(f"| {r['task']} | {r[key]} | {acts} | {r['step_latency_ms']:.3f} | "
                      f"{r['mean_return']:.3f} | {r['max_abs_dq']:.3g} | {r['max_abs_dreturn']:.3g} | "
                      f"{'(baseline)' if rel is None else f'{rel:.3g}'} | {'' if first is None else first} | "
-                     f"{r['default']} |")
+                     f"{r.get('default', '')} |")
     return "\n".join(lines)
+
+
+def cholesky_table(rows):
+    return choices_table(rows, "cholesky")
+
+
+def integrator_table(rows):
+    return choices_table(rows, "integrator")
 
 
 def solver_table(rows):
