@@ -4,8 +4,8 @@ from run directories by a fixed rule.
     python -m experiments.ablation RUN_DIR [RUN_DIR ...] --out results/ablation
 
 Each run directory is a sweep of one task (`results/ablation/run.sh` makes them). An *arm* is one
-setting of the factors `lr_decay`, `kl_direction` (grid points of a sweep), `data` and `mean_output`
-(static keys of a sweep); a *cell* is one task x base configuration (MMPO eps=0.015, MMPO+Ent
+setting of the factors `lr_decay`, `kl_direction` (grid points of a sweep), `data`, `mean_output` and
+`integrator` (static keys of a sweep); a *cell* is one task x base configuration (MMPO eps=0.015, MMPO+Ent
 eps=0.02 beta=-0.003, f-PPO alpha=-1). For a factor with the default level a and the alternative b,
 each cell compares the sampled-action final returns of all seeds with b against all seeds with a, the
 other factors held at the given context, seeds pooled over the `pool` factors.
@@ -29,7 +29,7 @@ import numpy as np
 
 from experiments import files, presets, report
 
-FACTORS = ("lr_decay", "kl_direction", "data", "mean_output")
+FACTORS = ("lr_decay", "kl_direction", "data", "mean_output", "integrator")
 LEVEL_NAMES = {"lr_decay": {0.0: "constant", 1.0: "linear"}, "kl_direction": {0.0: "new_old", 1.0: "old_new"}}
 MARGIN, LEVEL, RESAMPLES = 0.1, 0.9, 4000
 
@@ -52,6 +52,7 @@ def arms(data: dict[str, Any]) -> list[dict[str, Any]]:
             arm = {"task": g["task"], "algo": g["algo"], "base": base_label(g["algo"], hp),
                    "lr_decay": float(hp.get("lr_decay", 0.0)), "kl_direction": float(hp.get("kl_direction", 0.0)),
                    "data": static.get("data", "vecnormalize"), "mean_output": static.get("mean_output", "linear"),
+                   "integrator": static.get("integrator", "euler"),
                    "scores": report._finite_seeds(g["sampled"][c], ok), "eps": hp.get("eps"),
                    "seeds": int(ok.sum())}
             arm.update(kl_stats(g["metrics"], c, hp) if g["algo"] == "mmpo" and g["metrics"] else {})
@@ -141,11 +142,12 @@ def thesis_markdown(all_arms, defaults: dict[str, Any], random: dict[str, float]
     for x in all_arms:
         if x["algo"] != "mmpo" or any(x[k] != v for k, v in defaults.items()) or not x["scores"].size:
             continue
-        th = ref.get(x["task"], {}).get(x["base"])
+        th = ref.get(x["task"], {}).get(x["base"])  # None: a task or configuration the thesis has no number for
         m, s = float(x["scores"].mean()), float(x["scores"].std())
-        gap = (m - th[0]) / (th[0] - random[x["task"]])
+        thesis = "–" if th is None else f"{th[0]:.2f} ± {th[1]:.2f}"
+        gap = "–" if th is None else f"{(m - th[0]) / (th[0] - random[x['task']]):+.0%}"
         lines.append(f"| {report.task_name(x['task'])} | {x['base']} | {m:.2f} ± {s:.2f} ({x['seeds']}) "
-                     f"| {th[0]:.2f} ± {th[1]:.2f} | {gap:+.0%} "
+                     f"| {thesis} | {gap} "
                      f"| {x['kl_within_1.5eps']:.1%} | {x['kl_last10']:.4f} | {x['ramp_active_last10']:.1%} |")
     return lines + [""]
 
@@ -155,7 +157,7 @@ def analyse(run_dirs: list[str]) -> dict[str, Any]:
     all_arms = [x for r in runs for x in arms(r)]
     data = {"random": {t: r["random"][t]["mean"] for r in runs for t in r["tasks"]},
             "device": ", ".join(dict.fromkeys(r["device"] for r in runs))}
-    base_ctx = {"data": "vecnormalize", "mean_output": "linear"}
+    base_ctx = {"data": "vecnormalize", "mean_output": "linear", "integrator": "euler"}
     out = {"device": data["device"], "dirs": run_dirs, "comparisons": []}
     mmpo_arms = [x for x in all_arms if x["algo"] == "mmpo"]
     fppo_arms = [x for x in all_arms if x["algo"] == "fppo"]
@@ -166,12 +168,14 @@ def analyse(run_dirs: list[str]) -> dict[str, Any]:
     kl = compare(mmpo_arms, data["random"], "kl_direction", 0.0, 1.0, {"lr_decay": sched["choice"]})
     chosen = {"lr_decay": sched["choice"], "fppo_lr_decay": sched_f["choice"], "kl_direction": kl["choice"]}
     extra = []
-    for f, a, b in (("data", "vecnormalize", "ppo1"), ("mean_output", "linear", "tanh")):
+    for f, a, b in (("data", "vecnormalize", "ppo1"), ("mean_output", "linear", "tanh"), ("integrator", "euler", "rk4")):
         held = {k: v for k, v in base_ctx.items() if k != f}
-        extra.append(compare(mmpo_arms, data["random"], f, a, b, {**held, "lr_decay": sched["choice"]}))
+        r = compare(mmpo_arms, data["random"], f, a, b, {**held, "lr_decay": sched["choice"]})
+        if r["cells"] or f != "integrator":  # the integrator arms are optional (`run.sh ... integrator`)
+            extra.append(r)
     out["comparisons"] = [sched, sched_f, kl_held, kl] + extra
     out["random"] = data["random"]
-    out["defaults"] = {**chosen, **{r["factor"]: r["choice"] for r in extra}}
+    out["defaults"] = {"integrator": "euler", **chosen, **{r["factor"]: r["choice"] for r in extra}}
     out["arms"] = [{k: (v.tolist() if isinstance(v, np.ndarray) else v) for k, v in x.items()} for x in all_arms]
     return out
 
@@ -201,7 +205,9 @@ def readme(result: dict[str, Any]) -> str:
         f"- `lr_decay`: **{name('lr_decay', d['lr_decay'])}** for MMPO, "
         f"**{name('lr_decay', d['fppo_lr_decay'])}** for f-PPO",
         f"- `kl_direction`: **{name('kl_direction', d['kl_direction'])}**",
-        f"- `data`: **{d['data']}**; `mean_output`: **{d['mean_output']}**", "",
+        f"- `data`: **{d['data']}**; `mean_output`: **{d['mean_output']}**"
+        + (f"; `integrator`: **{d['integrator']}**" if any(r["factor"] == "integrator" for r in result["comparisons"])
+           else ""), "",
         "## MMPO at these defaults against the thesis (Table 3.4)", "",
         "Gap: (ours - thesis) / (thesis - random), 0 or more where this library reaches the thesis' mean. "
         "KL columns: the ramp's divergence per update, over all seeds and iterations. What was varied to "
@@ -209,7 +215,7 @@ def readme(result: dict[str, Any]) -> str:
         "the policy mean's output; all runs use 64 environments per run, where the thesis' code stepped one.", "",
     ]
     defaults_arm = {"lr_decay": d["lr_decay"], "kl_direction": d["kl_direction"], "data": d["data"],
-                    "mean_output": d["mean_output"]}
+                    "mean_output": d["mean_output"], "integrator": d.get("integrator", "euler")}
     lines += thesis_markdown(all_arms, defaults_arm, result["random"])
     lines += ["## Comparisons", ""]
     for r in result["comparisons"]:

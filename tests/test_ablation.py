@@ -6,7 +6,8 @@ from experiments import ablation
 
 
 def arm(task, factor_levels, scores, base="MMPO (eps=0.015)"):
-    levels = {"lr_decay": 0.0, "kl_direction": 0.0, "data": "vecnormalize", "mean_output": "linear", **factor_levels}
+    levels = {"lr_decay": 0.0, "kl_direction": 0.0, "data": "vecnormalize", "mean_output": "linear", "integrator": "euler",
+              **factor_levels}
     return {"task": task, "algo": "mmpo", "base": base, "scores": np.asarray(scores, float), **levels}
 
 
@@ -40,3 +41,24 @@ def test_context_holds_other_factors_and_pools_the_rest():
     held = ablation.compare(arms, {"a": 0.0}, "lr_decay", 0.0, 1.0, {"data": "vecnormalize"})
     pooled = ablation.compare(arms, {"a": 0.0}, "lr_decay", 0.0, 1.0, {})
     assert held["cells"][0]["n_a"] == 24 and pooled["cells"][0]["n_a"] == 48  # pooled over kl_direction (and data)
+
+
+def test_integrator_is_a_factor_of_its_own():
+    """RK4 arms compare against Euler arms of the same task and base; the other comparisons hold Euler."""
+    rng = np.random.default_rng(3)
+    arms = [arm("a", {"lr_decay": 1.0, "integrator": i}, rng.normal(m, 2, 12)) for i, m in (("euler", 100), ("rk4", 150))]
+    r = ablation.compare(arms, {"a": 0.0}, "integrator", "euler", "rk4", {"lr_decay": 1.0})
+    assert r["choice"] == "rk4" and r["cells"][0]["n_a"] == 12 and r["cells"][0]["n_b"] == 12
+    held = ablation.compare(arms, {"a": 0.0}, "lr_decay", 0.0, 1.0, {"integrator": "euler"})
+    assert held["cells"] == []  # no constant-rate arm: nothing to compare, the RK4 arm is not pooled in
+
+
+def test_thesis_table_marks_tasks_without_a_thesis_number():
+    x = {**arm("point_mass", {"lr_decay": 1.0}, [1.0, 3.0]), "seeds": 2, "kl_within_1.5eps": 1.0, "kl_last10": 0.01,
+         "ramp_active_last10": 0.02}
+    y = {**arm("hopper", {"lr_decay": 1.0}, [3143.46, 3143.46]), "seeds": 2, "kl_within_1.5eps": 0.5,
+         "kl_last10": 0.02, "ramp_active_last10": 0.1}
+    defaults = {"lr_decay": 1.0, "kl_direction": 0.0, "data": "vecnormalize", "mean_output": "linear", "integrator": "euler"}
+    lines = ablation.thesis_markdown([x, y], defaults, {"point_mass": 0.0, "hopper": 18.62})
+    assert "| point_mass | MMPO (eps=0.015) | 2.00 ± 1.00 (2) | – | – | 100.0% |" in lines[2]
+    assert "| 3143.46 ± 710.90 | +0% | 50.0% |" in lines[3]

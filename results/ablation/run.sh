@@ -2,11 +2,13 @@
 # The runs behind results/ablation/README.md: one sweep process per task on one GPU, sharing the card
 # through MPS where nvidia-cuda-mps-control exists. Rerunning the same command resumes every unfinished
 # sweep from its last checkpoint.
-#   bash results/ablation/run.sh RUNS_DIR [SECONDS] [TASKS] [grid|variants]
+#   bash results/ablation/run.sh RUNS_DIR [SECONDS] [TASKS] [grid|variants|integrator]
 # grid (default): Table 3.4's two configurations x lr_decay 0,1 x kl_direction new_old,old_new on TASKS
 #   (default all seven), and f-PPO x lr_decay 0,1 on $FPPO_TASKS;
 # variants: data=ppo1 and mean_output=tanh at lr_decay=1 x both KL directions on TASKS (the README used
-#   inverted_pendulum,inverted_double_pendulum,reacher,hopper,swimmer).
+#   inverted_pendulum,inverted_double_pendulum,reacher,hopper,swimmer);
+# integrator: integrator=rk4 (gym's -v2 integrator) at lr_decay=1, kl_direction=new_old on TASKS (give
+#   hopper,walker2d), against the grid's Euler runs of the same tasks.
 # SECONDS: wall limit per process (default 3600). Then: python -m experiments.ablation RUNS_DIR/*/ --out DIR
 set -u
 runs=${1:?RUNS_DIR}; limit=${2:-3600}
@@ -28,7 +30,9 @@ case $mode in
   variants)
     for t in ${tasks//,/ }; do for v in data=ppo1 mean_output=tanh; do
       jobs+=("mmpo-$t-${v/=/-}|preset=table3.4 env=$t lr_decay=1 kl_direction=new_old,old_new $v"); done; done;;
-  *) echo "mode $mode: valid choices: grid, variants" >&2; exit 2;;
+  integrator)
+    for t in ${tasks//,/ }; do jobs+=("mmpo-$t-integrator-rk4|preset=table3.4 env=$t lr_decay=1 integrator=rk4"); done;;
+  *) echo "mode $mode: valid choices: grid, variants, integrator" >&2; exit 2;;
 esac
 export XLA_PYTHON_CLIENT_MEM_FRACTION=$(python3 -c "print(f'{0.9 / ${#jobs[@]}:.3f}')")
 for j in "${jobs[@]}"; do
