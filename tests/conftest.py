@@ -29,12 +29,6 @@ FILE_GROUPS = {f"tests/test_{name}.py": group for group, names in {
     "toy-train": ("train", "device_loops", "thesis_choices"),
     "toy-sweep": ("sweep", "run_failures", "tensorboard", "api", "workers"),
 }.items() for name in names}
-# the longest groups (a cold run on 2 cores: toy-train and toy-sweep ~3.5 min of one worker each,
-# test_learning ~2, test_sharding's child ~1.5, hopper and inverted_pendulum ~1.5 and ~1), started
-# first, longest first, so the last group to finish is a short one. pyproject's addopts pass
-# --no-loadscope-reorder, else xdist would order the groups by their number of tests.
-LONGEST_FIRST = ("toy-train", "toy-sweep", "tests/test_learning.py", "tests/test_sharding.py",
-                 MJX_GROUP + "hopper", MJX_GROUP + "inverted_pendulum")
 
 
 # --------------------------------------------------------------------------------- xdist groups
@@ -51,21 +45,14 @@ def _group(item) -> str:
     return FILE_GROUPS.get(path, path)
 
 
-def _group_of(item) -> str:
-    mark = item.get_closest_marker("xdist_group")
-    return mark.args[0] if mark.args else mark.kwargs.get("name", "")
-
-
 @pytest.hookimpl(tryfirst=True)
 def pytest_collection_modifyitems(config, items):
-    """Give tests their xdist group (`_group`) unless they name one; then order them: the groups
-    of LONGEST_FIRST in that order, then the slow tests, then the rest, so the long groups start at
-    once on both workers and the quick files fill the gaps."""
+    """Give tests their xdist group (`_group`) unless they name one, and put the slow tests first so
+    the long groups start at once on both workers and the quick files fill the gaps."""
     for item in items:
         if not any(item.iter_markers("xdist_group")):
             item.add_marker(pytest.mark.xdist_group(_group(item)))
-    rank = {g: i for i, g in enumerate(LONGEST_FIRST)}
-    items.sort(key=lambda it: (rank.get(_group_of(it), len(rank)), not any(it.iter_markers("slow"))))
+    items.sort(key=lambda it: not any(it.iter_markers("slow")))
 
 
 # ----------------------------------------------------------------------------- compilation cache
