@@ -47,8 +47,8 @@ def _group(item) -> str:
 
 @pytest.hookimpl(tryfirst=True)
 def pytest_collection_modifyitems(config, items):
-    """Give tests their xdist group (`_group`) unless they name one, and put the slow tests first so
-    the long groups start at once on both workers and the quick files fill the gaps."""
+    """Give tests their xdist group (`_group`) unless they name one, and put the slow tests first
+    (xdist's loadgroup hands out whole groups, larger ones first; within a group this order holds)."""
     for item in items:
         if not any(item.iter_markers("xdist_group")):
             item.add_marker(pytest.mark.xdist_group(_group(item)))
