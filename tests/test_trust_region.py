@@ -1,5 +1,7 @@
 """Tests for mmpo_jax.trust_region: CG, Hessian-vector products, step size, batched line search, full update."""
 
+import functools
+
 import chex
 import jax
 import jax.numpy as jnp
@@ -245,12 +247,17 @@ def tiny_policy_problem(key):
     return p_old, surrogate, mean_kl_from(p_old)
 
 
-P_OLD, SURROGATE, MEAN_KL = tiny_policy_problem(jax.random.PRNGKey(21))
-kl_update = jax.jit(lambda p, dl: trust_region.trust_region_update(SURROGATE, MEAN_KL, p, dl))
+@functools.lru_cache(maxsize=None)
+def shared_problem():
+    """(p_old, surrogate, mean KL, jitted KL-constrained update): built on first use, not at import
+    (collection stays quick on every worker)."""
+    p_old, surrogate, mean_kl = tiny_policy_problem(jax.random.PRNGKey(21))
+    update = jax.jit(lambda p, dl: trust_region.trust_region_update(surrogate, mean_kl, p, dl))
+    return p_old, surrogate, mean_kl, update
 
 
 def test_trust_region_update_on_tiny_policy_respects_bound():
-    p_old, surrogate, divergence = P_OLD, SURROGATE, MEAN_KL
+    p_old, surrogate, divergence, kl_update = shared_problem()
     for delta in (0.01, 0.05):
         new, info = kl_update(p_old, delta)
         assert bool(info.accepted)
@@ -262,7 +269,7 @@ def test_trust_region_update_on_tiny_policy_respects_bound():
 
 @pytest.mark.slow
 def test_trust_region_update_alpha_divergence_and_vmap_over_delta():
-    p_old, surrogate = P_OLD, SURROGATE
+    p_old, surrogate, _, kl_update = shared_problem()
     mean_old, ls_old = policy(p_old, OBS)
 
     def update(delta, alpha):
