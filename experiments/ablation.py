@@ -215,7 +215,7 @@ def readme(result: dict[str, Any]) -> str:
         "the policy mean's output; all runs use 64 environments per run, where the thesis' code stepped one.", "",
     ]
     defaults_arm = {"lr_decay": d["lr_decay"], "kl_direction": d["kl_direction"], "data": d["data"],
-                    "mean_output": d["mean_output"], "integrator": d.get("integrator", "euler")}
+                    "mean_output": d["mean_output"], "integrator": d["integrator"]}
     lines += thesis_markdown(all_arms, defaults_arm, result["random"])
     lines += ["## Comparisons", ""]
     for r in result["comparisons"]:

@@ -21,6 +21,7 @@ from typing import Any
 import flax.struct
 import jax.numpy as jnp
 
+from mmpo_jax import envs
 from mmpo_jax.algorithms import fppo, mmpo, ppo, trpo
 
 ALGOS = ("mmpo", "fppo", "trpo", "ppo", "ppo_kl")
@@ -34,7 +35,6 @@ ACTION_BOUNDS = ("clip", "simulator")
 ACTIVATIONS = ("relu", "tanh")
 MEAN_OUTPUTS = ("linear", "tanh")
 DATA_HANDLING = ("vecnormalize", "ppo1")
-INTEGRATORS = ("euler", "rk4")  # envs.INTEGRATORS
 # StaticConfig fields added after runs were first checkpointed, with the value those runs implicitly had.
 ADDED_FIELDS = {"action_bounds": "clip", "learner_unroll": 1, "solver_iterations": None, "activation": "relu",
                 "mean_output": "linear", "data": "vecnormalize", "value_clip": True,
@@ -121,7 +121,7 @@ class StaticConfig:
     mean_output: str = _key("choice", MEAN_OUTPUTS)("linear")
     data: str = _key("choice", DATA_HANDLING)("vecnormalize")
     value_clip: bool = _key("bool")(True)
-    integrator: str = _key("choice", INTEGRATORS)("euler")
+    integrator: str = _key("choice", envs.INTEGRATORS)("euler")
 
     @property
     def obs_clip(self) -> float:
@@ -275,8 +275,6 @@ def _positive_int(cfg: StaticConfig, name: str) -> None:
 
 def validate_static(cfg: StaticConfig) -> None:
     """Raise `ConfigError` naming the bad value and the valid choices."""
-    from mmpo_jax import envs  # local: envs imports brax, slow; config stays light
-
     _check_algo(cfg.algo)
     tasks = tuple(envs.NAMES) + tuple(envs.TOY_NAMES)
     if cfg.task not in tasks:

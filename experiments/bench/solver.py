@@ -181,7 +181,7 @@ def run_integrator(flags, rec):
     _compare_choices(flags, rec, "integrator", envs.INTEGRATORS, lambda task: envs.INTEGRATORS[0])
 
 
-def choices_table(rows, key="cholesky"):
+def choices_table(rows, key):
     base = rows[0][key] if rows else ""
     lines = [f"| task | {key} | actions | ms/step | mean return | max abs dq vs {base} | max abs d(return) "
              "| max rel d(return) | first step with dq > 1e-6 | default |",
@@ -192,7 +192,7 @@ def choices_table(rows, key="cholesky"):
         lines.append(f"| {r['task']} | {r[key]} | {acts} | {r['step_latency_ms']:.3f} | "
                      f"{r['mean_return']:.3f} | {r['max_abs_dq']:.3g} | {r['max_abs_dreturn']:.3g} | "
                      f"{'(baseline)' if rel is None else f'{rel:.3g}'} | {'' if first is None else first} | "
-                     f"{r.get('default', '')} |")
+                     f"{r['default']} |")
     return "\n".join(lines)
 
 
