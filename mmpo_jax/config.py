@@ -91,7 +91,7 @@ class StaticConfig:
         None: the library's, envs.DEFAULT_SOLVER_ITERATIONS where the task has one, else brax's).
         Not allowed for the toy task, which has no solver.
       integrator: MuJoCo's time integrator (`envs.make`'s `integrator`): "euler" (brax's models of the
-        seven tasks) or "rk4" (gym's -v2 XMLs of Hopper and Walker2d, which brax's copies dropped).
+        seven tasks) or "rk4" (what gym's -v2 XMLs of every task but HalfCheetah set).
         Only "euler" for the toy task.
     """
 

@@ -30,8 +30,8 @@ Conventions:
   and DEFAULT_SOLVER_ITERATIONS's caps on IP (1), Reacher (2) and Swimmer (3), which stop the batch
   waiting for the few envs a trained policy drives into joint limits.
 - Integrator (`integrator=`): brax's models integrate with MuJoCo's semi-implicit Euler ("euler",
-  the default); "rk4" sets MuJoCo's fourth-order Runge-Kutta, which gym's -v2 XMLs of Hopper and
-  Walker2d use (brax's copies of those XMLs note that they removed it).
+  the default); "rk4" sets MuJoCo's fourth-order Runge-Kutta, which gym's -v2 XMLs of every task
+  but HalfCheetah use (brax's copies of the Hopper and Walker2d XMLs note that they removed it).
 - MJX's dense Cholesky factor and solves (`cholesky=`): `mmpo_jax.small_linalg`'s unrolled
   elementwise version ("unrolled") or jax.scipy.linalg's ("jax": LAPACK on CPU, cuSOLVER / cuBLAS
   batched calls on GPU). `DEFAULT_CHOLESKY` picks per task from GPU measurements ("unrolled" on six
@@ -425,8 +425,8 @@ def make(
       same factorisation as fused elementwise arithmetic); None: DEFAULT_CHOLESKY[name]
       (`resolve_cholesky`).
     integrator: MuJoCo's time integrator, one of INTEGRATORS: "euler" (the semi-implicit Euler of
-      brax's models, all seven tasks) or "rk4" (fourth-order Runge-Kutta, as gym's -v2 XMLs of Hopper
-      and Walker2d set it; brax's copies of them dropped it). About four dynamics evaluations per
+      brax's models, all seven tasks) or "rk4" (fourth-order Runge-Kutta, as gym's -v2 XMLs of every
+      task but HalfCheetah set it). About four dynamics evaluations per
       physics step instead of one. Only "euler" for the toy.
     options: passed to the brax environment's constructor (e.g. reset_noise_scale) or to
       `PointMass` (speed, action_cost, terminate_distance).

@@ -55,3 +55,19 @@ def disable_async_copies(environ=os.environ) -> None:
     else:
         flags.append(NO_ASYNC_COPIES)
     environ["XLA_FLAGS"] = " ".join(flags)
+
+
+FAST_CPU_COMPILE = ("--xla_backend_optimization_level=0", "--xla_cpu_use_fusion_emitters=false")
+"""Compile time over run time on the CPU: LLVM without optimisation and XLA's CPU fusions emitted
+by its older (non-MLIR) emitters. Programs compile several times faster and run up to about twice as
+slow; the test suite sets them (tests/conftest.py), a long run should not. Figures:
+benchmarks/cpu-2026-12-22-compile-flags/."""
+
+
+def with_flags(xla_flags: str, flags: tuple[str, ...]) -> str:
+    """XLA_FLAGS text with each of `flags` appended whose name (the part before "=") it does not
+    set yet: an explicit setting wins."""
+    words = xla_flags.split()
+    names = {w.split("=", 1)[0] for w in words}
+    words += [f for f in flags if f.split("=", 1)[0] not in names]
+    return " ".join(words)

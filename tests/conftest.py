@@ -8,6 +8,10 @@
 - `child_env` (session): the environment for a child process (`python -m experiments.sweep`, a
   script): this checkout first on the path and the same compilation cache, so a child loads the
   programs the tests (or earlier children) compiled.
+- Fast compiles: before JAX starts, XLA_FLAGS gets `mmpo_jax.xla_flags.FAST_CPU_COMPILE` (several
+  times shorter CPU compiles, slower steps: a test suite's trade), where this jaxlib accepts them;
+  the xdist workers and every child process inherit them. `MMPO_TEST_FAST_COMPILE=0` leaves
+  XLA_FLAGS alone.
 - Grouping for `--dist loadgroup`: tests that use `mjx` for one task run on that task's worker
   (group "mjx-<task>", taken from the test's `name` parameter or an explicit
   `@pytest.mark.xdist_group("mjx-<task>")`), so the task compiles once per run, whatever file the
@@ -17,6 +21,8 @@
 
 import functools
 import os
+import subprocess
+import sys
 import warnings
 from typing import NamedTuple
 
@@ -29,6 +35,39 @@ FILE_GROUPS = {f"tests/test_{name}.py": group for group, names in {
     "toy-train": ("train", "device_loops", "thesis_choices"),
     "toy-sweep": ("sweep", "run_failures", "tensorboard", "api", "workers"),
 }.items() for name in names}
+
+
+# -------------------------------------------------------------------------------- fast compiles
+
+FAST_COMPILE_OPT_OUT = "MMPO_TEST_FAST_COMPILE"
+
+
+def _accepted(xla_flags: str) -> bool:
+    """Whether a JAX process starts with these XLA_FLAGS (XLA aborts on a flag it does not know)."""
+    env = dict(os.environ, XLA_FLAGS=xla_flags, JAX_PLATFORMS="cpu")
+    p = subprocess.run([sys.executable, "-c", "import jax; jax.devices()"], env=env, capture_output=True,
+                       timeout=120)
+    return p.returncode == 0
+
+
+def _use_fast_compiles(environ=os.environ) -> None:
+    """Add FAST_CPU_COMPILE to environ["XLA_FLAGS"] once per run: the first pytest process (the xdist
+    controller) checks them in a child and sets them; workers and children inherit the result."""
+    from mmpo_jax import xla_flags
+
+    if environ.get(FAST_COMPILE_OPT_OUT, "1") == "0":
+        return
+    old = environ.get("XLA_FLAGS", "")
+    flags = xla_flags.with_flags(old, xla_flags.FAST_CPU_COMPILE)
+    if flags == old:  # set already: by the controller, or by hand
+        return
+    if _accepted(flags):
+        environ["XLA_FLAGS"] = flags
+    else:
+        environ[FAST_COMPILE_OPT_OUT] = "0"  # workers and children do not check again
+
+
+_use_fast_compiles()
 
 
 # --------------------------------------------------------------------------------- xdist groups

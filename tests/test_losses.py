@@ -61,8 +61,10 @@ def test_mmpo_kl_loss_values_and_ramp_gradient():
     for a, b in zip(g, g_kl):
         np.testing.assert_allclose(a, b, rtol=1e-6)
     # satisfied (strictly, and with equality): loss 0, gradient exactly 0
-    grad_aux = jax.jit(jax.grad(loss, has_aux=True))
-    kl_in_graph = grad_aux(params, 0.0)[1].kl  # the same computation, so eps == kl bit for bit
+    # op by op: the kl the ramp compares with eps is the kl returned, so eps == kl holds bit for bit
+    # (a compiled program may compute the two from separate fusions, rounded differently)
+    grad_aux = jax.grad(loss, has_aux=True)
+    kl_in_graph = grad_aux(params, 0.0)[1].kl
     for eps in (2.0 * kl, kl_in_graph):
         g, info = grad_aux(params, eps)
         assert float(info.active) == 0.0

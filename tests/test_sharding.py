@@ -131,7 +131,8 @@ def child(tmp_path_factory, child_env):
     out = tmp_path_factory.mktemp("sharded")
     # the 4 simulated devices are threads of one process: on a loaded 2-core machine one can reach a
     # collective > 40 s (XLA's default) after the others, which then abort the process; allow 600 s
-    flags = "--xla_force_host_platform_device_count=4 --xla_cpu_collective_call_terminate_timeout_seconds=600"
+    flags = os.environ.get("XLA_FLAGS", "") + (" --xla_force_host_platform_device_count=4"
+                                               " --xla_cpu_collective_call_terminate_timeout_seconds=600")
     env = child_env({"XLA_FLAGS": flags, "JAX_PLATFORMS": "cpu"})  # the cache keys name the flags
     t0 = time.perf_counter()
     p = subprocess.run([sys.executable, os.path.abspath(__file__), str(out)], env=env, capture_output=True,

@@ -25,3 +25,11 @@ def test_disable_async_copies_creates_or_extends_the_pass_list_without_repeats()
     xla_flags.disable_async_copies(env)
     assert env["XLA_FLAGS"] == ("--xla_a=1 --xla_disable_hlo_passes=my-pass,gpu-copy-async-wrapper,"
                                 "dynamic-slice-copy-fusion-async-wrapper")
+
+
+def test_with_flags_appends_only_flags_not_set_and_keeps_explicit_values():
+    both = xla_flags.with_flags("", xla_flags.FAST_CPU_COMPILE)
+    assert both.split() == list(xla_flags.FAST_CPU_COMPILE)
+    assert xla_flags.with_flags(both, xla_flags.FAST_CPU_COMPILE) == both
+    mine = "--xla_backend_optimization_level=2 --xla_foo=1"
+    assert xla_flags.with_flags(mine, xla_flags.FAST_CPU_COMPILE) == f"{mine} --xla_cpu_use_fusion_emitters=false"

@@ -176,8 +176,8 @@ def run_cholesky(flags, rec):
 
 
 def run_integrator(flags, rec):
-    """envs.make's integrators (Euler, brax's models, the baseline; RK4, gym's -v2 Hopper and
-    Walker2d), and Euler under a `perturb`-sized change of the actions as the yardstick."""
+    """envs.make's integrators (Euler, brax's models, the baseline; RK4, what gym's -v2
+    XMLs of every task but HalfCheetah set), and Euler under a `perturb`-sized change of the actions as the yardstick."""
     _compare_choices(flags, rec, "integrator", envs.INTEGRATORS, lambda task: envs.INTEGRATORS[0])
 
 
