@@ -290,6 +290,17 @@ class BraxEnv(Env):
         return small_linalg.unrolled_cholesky() if self.cholesky == "unrolled" else contextlib.nullcontext()
 
     def _reset_inner(self, key):
+        """brax's reset as one jitted function per `sys`: `step`'s auto-reset and `reset` trace MJX's
+        reset once between them (jit reuses the trace for the same input shapes), not twice; XLA
+        inlines the call, so the program is the same. A new `sys` (solver options replaced) gets a
+        new function, so no trace of an older model is reused."""
+        sys = self.brax_env.sys
+        cached = getattr(self, "_reset_jit", None)
+        if cached is None or cached[0] is not sys:
+            cached = self._reset_jit = (sys, jax.jit(lambda k: self._reset_brax(k)))
+        return cached[1](key)
+
+    def _reset_brax(self, key):
         with self._linalg():
             inner = self.brax_env.reset(key)
         inner = inner.replace(reward=jnp.zeros((), jnp.float32), done=jnp.zeros((), jnp.float32))
