@@ -276,8 +276,9 @@ class BraxEnv(Env):
         self.brax_solver_iterations = brax_solver_iterations  # brax's opt.iterations before `make`'s cap
         self.episode_length = int(episode_length)
         self.action_size = int(brax_env.action_size)
-        # eval_shape: brax's observation_size runs an eager (slow, un-jitted) MJX reset.
-        shape = jax.eval_shape(brax_env.reset, jnp.zeros((2,), jnp.uint32)).obs.shape  # raw key
+        # eval_shape: brax's observation_size runs an eager (slow, un-jitted) MJX reset. Through the
+        # jitted reset, the trace is the one a rollout from raw uint32[2] keys reuses.
+        shape = jax.eval_shape(self._reset_inner, jnp.zeros((2,), jnp.uint32))[1].shape
         self.observation_size = int(shape[-1])
 
     @property
