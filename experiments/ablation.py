@@ -2,6 +2,12 @@
 from run directories by a fixed rule.
 
     python -m experiments.ablation RUN_DIR [RUN_DIR ...] --out results/ablation
+    python -m experiments.ablation RUN_DIR [RUN_DIR ...] --factor integrator --out DIR
+
+The first decides every factor in turn; `--factor F` compares F's two levels alone, every other factor
+at the library's current default (arms added to a decided grid). Directories committed without their
+curves (metrics.npz) give scores without KL statistics; an arm split over several directories (seed
+sets) is pooled.
 
 Each run directory is a sweep of one task (`results/ablation/run.sh` makes them). An *arm* is one
 setting of the factors `lr_decay`, `kl_direction` (grid points of a sweep), `data`, `mean_output` and
@@ -28,10 +34,18 @@ from typing import Any
 import numpy as np
 
 from experiments import files, presets, report
+from mmpo_jax import config
 
 FACTORS = ("lr_decay", "kl_direction", "data", "mean_output", "integrator")
 LEVEL_NAMES = {"lr_decay": {0.0: "constant", 1.0: "linear"}, "kl_direction": {0.0: "new_old", 1.0: "old_new"}}
 MARGIN, LEVEL, RESAMPLES = 0.1, 0.9, 4000
+ALTERNATIVES = {"lr_decay": (0.0, 1.0), "kl_direction": (0.0, 1.0), "data": ("vecnormalize", "ppo1"),
+                "mean_output": ("linear", "tanh"), "integrator": ("euler", "rk4")}
+RULE = ("Per task x configuration (a cell): d = mean(b) - mean(a) over all seeds of each level, divided by the "
+        "task's span (best arm's mean - uniform-random return); the other factors held as stated, "
+        "seeds pooled over the factors not held. The alternative b replaces the default a when the 90% "
+        "bootstrap interval of the mean of d over all cells lies above 0 and no cell is \"worse\" (its "
+        f"interval entirely below -{MARGIN:g}); otherwise a stays.")
 
 
 def base_label(algo: str, hp: dict[str, Any]) -> str:
@@ -52,7 +66,7 @@ def arms(data: dict[str, Any]) -> list[dict[str, Any]]:
             arm = {"task": g["task"], "algo": g["algo"], "base": base_label(g["algo"], hp),
                    "lr_decay": float(hp.get("lr_decay", 0.0)), "kl_direction": float(hp.get("kl_direction", 0.0)),
                    "data": static.get("data", "vecnormalize"), "mean_output": static.get("mean_output", "linear"),
-                   "integrator": static.get("integrator", "euler"),
+                   "integrator": static.get("integrator", "euler"), "num_envs": static.get("num_envs"),
                    "scores": report._finite_seeds(g["sampled"][c], ok), "eps": hp.get("eps"),
                    "seeds": int(ok.sum())}
             arm.update(kl_stats(g["metrics"], c, hp) if g["algo"] == "mmpo" and g["metrics"] else {})
@@ -133,30 +147,109 @@ def comparison_markdown(r: dict[str, Any]) -> list[str]:
     return lines + [""]
 
 
+KL_STATS = ("kl_within_1.5eps", "kl_last10", "ramp_active_last10")
+
+
+def _pooled(all_arms: list[dict[str, Any]]) -> list[dict[str, Any]]:
+    """Arms of the same task, configuration and factor levels (from several run directories) as one:
+    scores concatenated, seeds summed, KL statistics seed-weighted where every part has them."""
+    groups: dict[tuple, list[dict[str, Any]]] = {}
+    for x in all_arms:
+        groups.setdefault((x["task"], x["algo"], x["base"], *(x[f] for f in FACTORS)), []).append(x)
+    out = []
+    for parts in groups.values():
+        x = {**parts[0], "scores": np.concatenate([p["scores"] for p in parts]),
+             "seeds": sum(p["seeds"] for p in parts)}
+        for k in KL_STATS:
+            x.pop(k, None)
+            if all(k in p for p in parts) and x["seeds"]:
+                x[k] = sum(p[k] * p["seeds"] for p in parts) / x["seeds"]
+        out.append(x)
+    return out
+
+
+def _stat(arm: dict[str, Any], key: str, fmt: str) -> str:
+    """An arm's KL statistic formatted, or "–" for an arm loaded without curves."""
+    return format(arm[key], fmt) if key in arm else "–"
+
+
 def thesis_markdown(all_arms, defaults: dict[str, Any], random: dict[str, float]) -> list[str]:
     """MMPO and MMPO+Ent at the chosen defaults against Table 3.4, with the KL statistics. The gap is
     (ours - thesis) / (thesis - random): the share of the thesis' improvement over random missing."""
     ref = presets.PRESETS["table3.4"].reference["final"]
     lines = ["| task | configuration | this library (n) | thesis | gap | KL <= 1.5 eps | KL, last 10% | ramp active, last 10% |",
              "|---|---|---:|---:|---:|---:|---:|---:|"]
-    for x in all_arms:
+    for x in _pooled(all_arms):
         if x["algo"] != "mmpo" or any(x[k] != v for k, v in defaults.items()) or not x["scores"].size:
             continue
         th = ref.get(x["task"], {}).get(x["base"])  # None: a task or configuration the thesis has no number for
         m, s = float(x["scores"].mean()), float(x["scores"].std())
         thesis = "–" if th is None else f"{th[0]:.2f} ± {th[1]:.2f}"
-        gap = "–" if th is None else f"{(m - th[0]) / (th[0] - random[x['task']]):+.0%}"
+        gap = "–" if th is None else f"{(m - th[0]) / (th[0] - random[x['task']]):+.1%}"
         lines.append(f"| {report.task_name(x['task'])} | {x['base']} | {m:.2f} ± {s:.2f} ({x['seeds']}) "
                      f"| {thesis} | {gap} "
-                     f"| {x['kl_within_1.5eps']:.1%} | {x['kl_last10']:.4f} | {x['ramp_active_last10']:.1%} |")
+                     f"| {_stat(x, 'kl_within_1.5eps', '.1%')} | {_stat(x, 'kl_last10', '.4f')} "
+                     f"| {_stat(x, 'ramp_active_last10', '.1%')} |")
     return lines + [""]
 
 
-def analyse(run_dirs: list[str]) -> dict[str, Any]:
-    runs = [report.load([d]) for d in run_dirs]  # one by one: arms of a task live in several directories
+def _load(run_dirs: list[str]) -> tuple[list[dict[str, Any]], dict[str, Any]]:
+    """All arms of the run directories, and their random baselines and devices."""
+    # one by one: arms of a task live in several directories; a directory committed without its
+    # curves (metrics.npz) gives scores, no KL statistics
+    runs = [report.load([d], curves=os.path.exists(os.path.join(d, "metrics.npz"))) for d in run_dirs]
     all_arms = [x for r in runs for x in arms(r)]
     data = {"random": {t: r["random"][t]["mean"] for r in runs for t in r["tasks"]},
             "device": ", ".join(dict.fromkeys(r["device"] for r in runs))}
+    return all_arms, data
+
+
+def library_defaults() -> dict[str, Any]:
+    """MMPO's current level of each factor (mmpo_jax.config's defaults)."""
+    hp, st = config.default_hparams("mmpo"), config.default_static("mmpo")
+    return {"lr_decay": float(hp.lr_decay), "kl_direction": float(hp.kl_direction), "data": st.data,
+            "mean_output": st.mean_output, "integrator": st.integrator}
+
+
+def analyse_factor(run_dirs: list[str], factor: str) -> dict[str, Any]:
+    """One factor against its other level, every other factor held at the library's current default
+    (`--factor`: arms that add one choice to runs decided before)."""
+    if factor not in ALTERNATIVES:
+        raise ValueError(f"--factor {factor!r}: valid choices: {', '.join(ALTERNATIVES)}")
+    all_arms, data = _load(run_dirs)
+    d = library_defaults()
+    a = d[factor]
+    b = next(level for level in ALTERNATIVES[factor] if level != a)
+    r = compare([x for x in all_arms if x["algo"] == "mmpo"], data["random"], factor, a, b,
+                {k: v for k, v in d.items() if k != factor})
+    return {"device": data["device"], "dirs": run_dirs, "factor": factor, "comparisons": [r],
+            "defaults": {**d, factor: r["choice"]}, "library_defaults": d, "random": data["random"],
+            "arms": [{k: (v.tolist() if isinstance(v, np.ndarray) else v) for k, v in x.items()} for x in all_arms]}
+
+
+def factor_readme(result: dict[str, Any]) -> str:
+    """README of `analyse_factor`: the rule, the decision, the cells, both levels against the thesis."""
+    all_arms = [{**x, "scores": np.asarray(x["scores"])} for x in result["arms"]]
+    r, f, d = result["comparisons"][0], result["factor"], result["library_defaults"]
+    envs = sorted({x["num_envs"] for x in all_arms if x.get("num_envs")})
+    held = ", ".join(f"{k}={name(k, v)}" for k, v in d.items() if k != f)
+    lines = [f"# `{f}`: {name(f, r['b'])} against {name(f, r['a'])}", "",
+             f"Device: {result['device']}. Environments per run: {', '.join(map(str, envs))}. Every other "
+             f"factor at the library's default ({held}). Sampled-action score of the final policy over 20 "
+             "episodes, seeds pooled over the run directories (`python -m experiments.ablation DIRS --factor "
+             f"{f} --out DIR`).", "",
+             "## The rule", "", RULE, "",
+             "## Decision", "", f"`{f}`: **{name(f, r['choice'])}**" + (
+                 "" if r["cells"] else " (no cell has both levels)"), "",
+             "## Against the thesis (Table 3.4)", ""]
+    compared = [x for x in all_arms if (x["task"], x["base"]) in {(c["task"], c["base"]) for c in r["cells"]}]
+    for level in (r["a"], r["b"]):
+        lines += [f"{f}={name(f, level)}:", ""] + thesis_markdown(compared, {**d, f: level}, result["random"])
+    return "\n".join(lines + ["## Comparison", ""] + comparison_markdown(r))
+
+
+def analyse(run_dirs: list[str]) -> dict[str, Any]:
+    all_arms, data = _load(run_dirs)
     base_ctx = {"data": "vecnormalize", "mean_output": "linear", "integrator": "euler"}
     out = {"device": data["device"], "dirs": run_dirs, "comparisons": []}
     mmpo_arms = [x for x in all_arms if x["algo"] == "mmpo"]
@@ -193,11 +286,7 @@ def readme(result: dict[str, Any]) -> str:
         "and `mean_output=tanh`); the tables by `python -m experiments.ablation RUNS/*/ --out results/ablation`. "
         "`runs/` holds each sweep's config.json (its command), results.json and summary.md.", "",
         "## The rule", "",
-        "Per task x configuration (a cell): d = mean(b) - mean(a) over all seeds of each level, divided by the "
-        "task's span (best arm's mean - uniform-random return); the other factors held as stated, "
-        "seeds pooled over the factors not held. The alternative b replaces the default a when the 90% "
-        "bootstrap interval of the mean of d over all cells lies above 0 and no cell is \"worse\" (its "
-        f"interval entirely below -{MARGIN:g}); otherwise a stays. Order: the schedule first, then the KL "
+        RULE + " Order: the schedule first, then the KL "
         "direction at the chosen schedule (decided on the comparison that pools the `data` and `mean_output` "
         "arms as well, which gives more seeds where those ran; the one with them held is shown beside it), "
         "then `data` and `mean_output` at the chosen schedule.", "",
@@ -227,15 +316,18 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="python -m experiments.ablation", description=__doc__.split("\n\n")[0])
     ap.add_argument("run_dirs", nargs="+")
     ap.add_argument("--out", required=True, help="folder for README.md and ablation.json")
+    ap.add_argument("--factor", choices=list(ALTERNATIVES), help="only this factor, every other one at the "
+                    "library's default (README of that comparison alone)")
     args = ap.parse_args(argv)
     try:
-        result = analyse(args.run_dirs)
+        result = analyse_factor(args.run_dirs, args.factor) if args.factor else analyse(args.run_dirs)
     except (FileNotFoundError, KeyError, ValueError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
     os.makedirs(args.out, exist_ok=True)
     files.atomic_write_text(os.path.join(args.out, "ablation.json"), json.dumps(result, indent=1, default=str))
-    files.atomic_write_text(os.path.join(args.out, "README.md"), readme(result))
+    files.atomic_write_text(os.path.join(args.out, "README.md"),
+                            factor_readme(result) if args.factor else readme(result))
     print(f"wrote {args.out}/README.md, ablation.json; defaults: {result['defaults']}")
     return 0
 

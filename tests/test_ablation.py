@@ -61,4 +61,21 @@ def test_thesis_table_marks_tasks_without_a_thesis_number():
     defaults = {"lr_decay": 1.0, "kl_direction": 0.0, "data": "vecnormalize", "mean_output": "linear", "integrator": "euler"}
     lines = ablation.thesis_markdown([x, y], defaults, {"point_mass": 0.0, "hopper": 18.62})
     assert "| point_mass | MMPO (eps=0.015) | 2.00 ± 1.00 (2) | – | – | 100.0% |" in lines[2]
-    assert "| 3143.46 ± 710.90 | +0% | 50.0% |" in lines[3]
+    assert "| 3143.46 ± 710.90 | +0.0% | 50.0% |" in lines[3]
+
+
+def test_thesis_table_of_an_arm_without_curves_has_no_kl_columns():
+    """An arm of a directory committed without metrics.npz has scores only: its KL cells read "–"."""
+    x = {**arm("hopper", {"lr_decay": 1.0}, [3000.0, 3286.92]), "seeds": 2}
+    defaults = {"lr_decay": 1.0, "kl_direction": 0.0, "data": "vecnormalize", "mean_output": "linear", "integrator": "euler"}
+    line = ablation.thesis_markdown([x], defaults, {"hopper": 18.62})[2]
+    assert line.endswith("| 3143.46 ± 710.90 | +0.0% | – | – | – |"), line
+
+
+def test_thesis_table_pools_an_arm_split_over_directories():
+    """Seeds 0-1 in one directory and 2-3 in another: one row of 4 seeds, KL weighted by seeds."""
+    parts = [{**arm("hopper", {"lr_decay": 1.0}, s), "seeds": 2, "kl_within_1.5eps": w, "kl_last10": 0.01,
+              "ramp_active_last10": 0.0} for s, w in (([3000.0, 3100.0], 1.0), ([3200.0, 3300.0], 0.5))]
+    defaults = {"lr_decay": 1.0, "kl_direction": 0.0, "data": "vecnormalize", "mean_output": "linear", "integrator": "euler"}
+    lines = ablation.thesis_markdown(parts, defaults, {"hopper": 18.62})
+    assert len(lines) == 4 and "| 3150.00 ± 111.80 (4) |" in lines[2] and "| 75.0% |" in lines[2], lines
