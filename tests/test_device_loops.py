@@ -82,11 +82,12 @@ def assert_same_training(algo, exact):
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("algo", ["mmpo", "ppo", "trpo"])
+@pytest.mark.parametrize("algo", ["ppo", "trpo"])
 def test_training_is_the_same_with_and_without(algo):
     """Each algorithm's minibatch loops, the rollout, GAE and the iteration metrics go through
     `opaque`; switching it off (`make_train(..., opaque_copies=False)`) trains alike. Under the suite's
-    compile-time XLA flags (tests/conftest.py) fusions may round differently, so: to float32 rounding."""
+    compile-time XLA flags (tests/conftest.py) fusions may round differently, so: to float32 rounding.
+    MMPO: bit for bit, in the test below."""
     assert_same_training(algo, exact=False)
 
 
