@@ -222,7 +222,8 @@ def analyse_factor(run_dirs: list[str], factor: str) -> dict[str, Any]:
     b = next(level for level in ALTERNATIVES[factor] if level != a)
     r = compare([x for x in all_arms if x["algo"] == "mmpo"], data["random"], factor, a, b,
                 {k: v for k, v in d.items() if k != factor})
-    return {"device": data["device"], "dirs": run_dirs, "factor": factor, "comparisons": [r],
+    commands = [json.load(open(os.path.join(d, "config.json"))).get("command", "") for d in run_dirs]
+    return {"device": data["device"], "dirs": run_dirs, "commands": commands, "factor": factor, "comparisons": [r],
             "defaults": {**d, factor: r["choice"]}, "library_defaults": d, "random": data["random"],
             "arms": [{k: (v.tolist() if isinstance(v, np.ndarray) else v) for k, v in x.items()} for x in all_arms]}
 
@@ -238,6 +239,8 @@ def factor_readme(result: dict[str, Any]) -> str:
              f"factor at the library's default ({held}). Sampled-action score of the final policy over 20 "
              "episodes, seeds pooled over the run directories (`python -m experiments.ablation DIRS --factor "
              f"{f} --out DIR`).", "",
+             "The runs (each directory's command):", "",
+             *[f"- `{c}`" for c in result.get("commands", []) if c], "",
              "## The rule", "", RULE, "",
              "## Decision", "", f"`{f}`: **{name(f, r['choice'])}**" + (
                  "" if r["cells"] else " (no cell has both levels)"), "",
