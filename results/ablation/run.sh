@@ -7,8 +7,9 @@
 #   (default all seven), and f-PPO x lr_decay 0,1 on $FPPO_TASKS;
 # variants: data=ppo1 and mean_output=tanh at lr_decay=1 x both KL directions on TASKS (the README used
 #   inverted_pendulum,inverted_double_pendulum,reacher,hopper,swimmer);
-# integrator: integrator=rk4 (gym's -v2 integrator) at lr_decay=1, kl_direction=new_old on TASKS (give
-#   hopper,walker2d), against the grid's Euler runs of the same tasks.
+# integrator: integrator=rk4 (what gym's -v2 XMLs set on every task but halfcheetah) at lr_decay=1,
+#   kl_direction=new_old on TASKS (e.g. hopper,walker2d,swimmer,inverted_double_pendulum), against the
+#   grid's Euler runs of the same tasks (then: experiments.ablation ... --factor integrator).
 # SECONDS: wall limit per process (default 3600). Then: python -m experiments.ablation RUNS_DIR/*/ --out DIR
 set -u
 runs=${1:?RUNS_DIR}; limit=${2:-3600}
