@@ -222,7 +222,10 @@ def analyse_factor(run_dirs: list[str], factor: str) -> dict[str, Any]:
     b = next(level for level in ALTERNATIVES[factor] if level != a)
     r = compare([x for x in all_arms if x["algo"] == "mmpo"], data["random"], factor, a, b,
                 {k: v for k, v in d.items() if k != factor})
-    commands = [json.load(open(os.path.join(d, "config.json"))).get("command", "") for d in run_dirs]
+    commands = []
+    for d in run_dirs:
+        with open(os.path.join(d, "config.json")) as f:
+            commands.append(json.load(f).get("command", ""))
     return {"device": data["device"], "dirs": run_dirs, "commands": commands, "factor": factor, "comparisons": [r],
             "defaults": {**d, factor: r["choice"]}, "library_defaults": d, "random": data["random"],
             "arms": [{k: (v.tolist() if isinstance(v, np.ndarray) else v) for k, v in x.items()} for x in all_arms]}
@@ -235,10 +238,10 @@ def factor_readme(result: dict[str, Any]) -> str:
     envs = sorted({x["num_envs"] for x in all_arms if x.get("num_envs")})
     held = ", ".join(f"{k}={name(k, v)}" for k, v in d.items() if k != f)
     lines = [f"# `{f}`: {name(f, r['b'])} against {name(f, r['a'])}", "",
-             f"Device: {result['device']}. Environments per run: {', '.join(map(str, envs))}. Every other "
-             f"factor at the library's default ({held}). Sampled-action score of the final policy over 20 "
-             "episodes, seeds pooled over the run directories (`python -m experiments.ablation DIRS --factor "
-             f"{f} --out DIR`).", "",
+             (f"Device: {result['device']}. Environments per run: {', '.join(map(str, envs))}. Every other "
+              f"factor at the library's default ({held}). Sampled-action score of the final policy over 20 "
+              "episodes, seeds pooled over the run directories (`python -m experiments.ablation DIRS --factor "
+              f"{f} --out DIR`)."), "",
              "The runs (each directory's command):", "",
              *[f"- `{c}`" for c in result.get("commands", []) if c], "",
              "## The rule", "", RULE, "",

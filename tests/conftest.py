@@ -46,7 +46,7 @@ def _accepted(xla_flags: str) -> bool:
     """Whether a JAX process starts with these XLA_FLAGS (XLA aborts on a flag it does not know)."""
     env = dict(os.environ, XLA_FLAGS=xla_flags, JAX_PLATFORMS="cpu")
     p = subprocess.run([sys.executable, "-c", "import jax; jax.devices()"], env=env, capture_output=True,
-                       timeout=120)
+                       timeout=120, check=False)
     return p.returncode == 0
 
 

@@ -64,9 +64,11 @@ def _on_and_off(algo):
 
 
 def _leaves(metrics, state):
-    keys = lambda a: jax.random.key_data(a) if jax.dtypes.issubdtype(a.dtype, jax.dtypes.prng_key) else a  # noqa: E731
+    def data(a):  # typed PRNG keys as their uint32 words
+        return jax.random.key_data(a) if jax.dtypes.issubdtype(a.dtype, jax.dtypes.prng_key) else a
+
     return [(k, np.asarray(metrics[k])) for k in metrics] + [
-        ("state", np.asarray(keys(a))) for a in jax.tree.leaves(state)]
+        ("state", np.asarray(data(a))) for a in jax.tree.leaves(state)]
 
 
 def assert_same_training(algo, exact):
@@ -96,7 +98,7 @@ def test_training_is_bit_identical_with_and_without_under_xlas_default_flags(chi
     """The same bits, on and off, where XLA compiles as it does for a user (no XLA_FLAGS): MMPO, in a
     child process."""
     p = subprocess.run([sys.executable, os.path.abspath(__file__), "mmpo"], env=child_env({"XLA_FLAGS": ""}),
-                       capture_output=True, text=True, timeout=600)
+                       capture_output=True, text=True, timeout=600, check=False)
     assert p.returncode == 0, p.stdout[-2000:] + p.stderr[-4000:]
     assert "bit-identical: mmpo" in p.stdout
 

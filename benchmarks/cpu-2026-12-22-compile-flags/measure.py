@@ -47,7 +47,7 @@ def measure(program, xla_flags):
                MMPO_TEST_FAST_COMPILE="0")  # importing tests.conftest must not add the flags
     env.pop("JAX_COMPILATION_CACHE_DIR", None)
     p = subprocess.run([sys.executable, "-c", CHILD, program], env=env, capture_output=True, text=True,
-                       cwd=ROOT, timeout=900)
+                       cwd=ROOT, timeout=900, check=False)
     if p.returncode != 0:
         raise SystemExit(f"{program} with XLA_FLAGS={xla_flags!r} failed:\n{p.stderr[-3000:]}")
     return json.loads(p.stdout.strip().splitlines()[-1])
@@ -56,6 +56,7 @@ def measure(program, xla_flags):
 def main(out=HERE):
     sys.path.insert(0, ROOT)
     import jax
+
     from mmpo_jax import xla_flags
 
     fast = " ".join(xla_flags.FAST_CPU_COMPILE)
