@@ -223,9 +223,9 @@ def analyse_factor(run_dirs: list[str], factor: str) -> dict[str, Any]:
     r = compare([x for x in all_arms if x["algo"] == "mmpo"], data["random"], factor, a, b,
                 {k: v for k, v in d.items() if k != factor})
     commands = []
-    for d in run_dirs:
-        with open(os.path.join(d, "config.json")) as f:
-            commands.append(json.load(f).get("command", ""))
+    for run_dir in run_dirs:
+        with open(os.path.join(run_dir, "config.json")) as cfg:
+            commands.append(json.load(cfg).get("command", ""))
     return {"device": data["device"], "dirs": run_dirs, "commands": commands, "factor": factor, "comparisons": [r],
             "defaults": {**d, factor: r["choice"]}, "library_defaults": d, "random": data["random"],
             "arms": [{k: (v.tolist() if isinstance(v, np.ndarray) else v) for k, v in x.items()} for x in all_arms]}

@@ -1,6 +1,7 @@
 """experiments.ablation's decision rule on synthetic arms (no training)."""
 
 import numpy as np
+import pytest
 
 from experiments import ablation
 
@@ -79,3 +80,30 @@ def test_thesis_table_pools_an_arm_split_over_directories():
     defaults = {"lr_decay": 1.0, "kl_direction": 0.0, "data": "vecnormalize", "mean_output": "linear", "integrator": "euler"}
     lines = ablation.thesis_markdown(parts, defaults, {"hopper": 18.62})
     assert len(lines) == 4 and "| 3150.00 ± 111.80 (4) |" in lines[2] and "| 75.0% |" in lines[2], lines
+
+
+def test_one_factor_at_the_library_defaults_names_its_runs_and_decides(tmp_path, monkeypatch):
+    """`--factor integrator`: RK4 arms against Euler arms with every other factor at the library's
+    default; the README lists each directory's command, the decision and the cells."""
+    import json
+
+    rng = np.random.default_rng(4)
+    arms = [{**arm(t, {"lr_decay": 1.0, "integrator": i}, rng.normal(m, 2, 12)), "seeds": 12, "num_envs": 16}
+            for t in "ab" for i, m in (("euler", 100), ("rk4", 150))]
+    arms.append({**arm("a", {"lr_decay": 0.0, "integrator": "rk4"}, [0.0] * 12), "seeds": 12})  # not at the defaults
+    dirs = []
+    for k in range(2):
+        (tmp_path / f"r{k}").mkdir()
+        (tmp_path / f"r{k}" / "config.json").write_text(json.dumps({"command": f"python -m experiments.sweep run{k}"}))
+        dirs.append(str(tmp_path / f"r{k}"))
+    monkeypatch.setattr(ablation, "_load", lambda run_dirs: (arms, {"random": RANDOM, "device": "cpu"}))
+    result = ablation.analyse_factor(dirs, "integrator")
+    r = result["comparisons"][0]
+    assert (r["a"], r["b"], r["choice"]) == ("euler", "rk4", "rk4") and len(r["cells"]) == 2
+    assert r["context"] == {k: v for k, v in ablation.library_defaults().items() if k != "integrator"}
+    assert result["defaults"]["integrator"] == "rk4" and result["library_defaults"]["integrator"] == "euler"
+    text = ablation.factor_readme(result)
+    assert "- `python -m experiments.sweep run0`" in text and "- `python -m experiments.sweep run1`" in text
+    assert "`integrator`: **rk4**" in text and "Environments per run: 16." in text
+    with pytest.raises(ValueError, match="--factor 'hidden': valid choices: lr_decay, kl_direction"):
+        ablation.analyse_factor(dirs, "hidden")
