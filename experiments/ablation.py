@@ -69,21 +69,9 @@ def arms(data: dict[str, Any]) -> list[dict[str, Any]]:
                    "integrator": static.get("integrator", "euler"), "num_envs": static.get("num_envs"),
                    "scores": report._finite_seeds(g["sampled"][c], ok), "eps": hp.get("eps"),
                    "seeds": int(ok.sum())}
-            arm.update(kl_stats(g["metrics"], c, hp) if g["algo"] == "mmpo" and g["metrics"] else {})
+            arm.update(report.kl_stats(g["metrics"], c, hp) if g["algo"] == "mmpo" and g["metrics"] else {})
             out.append(arm)
     return out
-
-
-def kl_stats(metrics: dict[str, np.ndarray], c: int, hp: dict[str, Any]) -> dict[str, float]:
-    """KL per update in the direction the ramp bounds: the share of iterations (all seeds) with
-    KL <= 1.5 eps, its mean over the last 10% of iterations, and the share of minibatches with the ramp
-    active over the last 10%. metrics: [C, S, I] arrays."""
-    kl = metrics["kl_old_new" if hp.get("kl_direction", 0.0) > 0.5 else "kl"][c]  # [S, I]
-    tail = max(1, kl.shape[-1] // 10)
-    with np.errstate(invalid="ignore"):
-        return {"kl_within_1.5eps": float(np.mean(kl <= 1.5 * hp["eps"])),
-                "kl_last10": float(np.nanmean(kl[:, -tail:])),
-                "ramp_active_last10": float(np.nanmean(metrics["kl_ramp_active"][c][:, -tail:]))}
 
 
 def _select(all_arms, task, base, fixed):
@@ -290,7 +278,7 @@ def readme(result: dict[str, Any]) -> str:
         "configurations on all seven tasks, and f-PPO's schedule on three) and `bash results/ablation/run.sh "
         "RUNS 3600 inverted_pendulum,inverted_double_pendulum,reacher,hopper,swimmer variants` (`data=ppo1` "
         "and `mean_output=tanh`); the tables by `python -m experiments.ablation RUNS/*/ --out results/ablation`. "
-        "`runs/` holds each sweep's config.json (its command), results.json and summary.md.", "",
+        "`ablation.json` holds every arm's per-seed scores and KL statistics (the run directories themselves are not committed).", "",
         "## The rule", "",
         RULE + " Order: the schedule first, then the KL "
         "direction at the chosen schedule (decided on the comparison that pools the `data` and `mean_output` "

@@ -24,7 +24,6 @@ configuration is best), in summary.md and normalized.csv.
 from __future__ import annotations
 
 import argparse
-import json
 import math
 import os
 import sys
@@ -33,118 +32,21 @@ from typing import Any
 
 import numpy as np
 
-from experiments import files
-from experiments.plots import (PLOTS, _log_kl_axis, _steps_axis, alpha_pairs, curve, fmt_steps,  # noqa: F401
-                               labels_in_order, plot_alpha_pairs, plot_metric, task_name)
-from experiments.presets import THESIS_TASKS
+from experiments import files, rundir
+from experiments.plots import (  # noqa: F401
+    PLOTS,
+    _log_kl_axis,
+    _steps_axis,
+    alpha_pairs,
+    curve,
+    fmt_steps,
+    labels_in_order,
+    plot_alpha_pairs,
+    plot_metric,
+    task_name,
+)
+from experiments.rundir import effective_static, load, load_run, merge, pool_seeds  # noqa: F401
 from mmpo_jax import config
-
-# ----------------------------------------------------------------------------------------- loading
-
-def load_run(run_dir: str, curves: bool = True) -> dict[str, Any]:
-    """config.json + results.json + metrics.npz of a finished run directory. curves=False (what a
-    `--baseline` comparison needs: final returns only) skips metrics.npz, so a directory committed
-    without its curves loads too and pools with one that has them; the groups' "metrics" are empty."""
-    for f in ("config.json", "results.json") + (("metrics.npz",) if curves else ()):
-        if not os.path.exists(os.path.join(run_dir, f)):
-            raise FileNotFoundError(f"{run_dir} has no {f}: not a finished run directory "
-                                    f"(rerun its sweep command to finish it)")
-    with open(os.path.join(run_dir, "config.json")) as f:
-        cfg = json.load(f)
-    with open(os.path.join(run_dir, "results.json")) as f:
-        res = json.load(f)
-    metrics = files.load_npz(os.path.join(run_dir, "metrics.npz")) if curves else {}
-    groups = []
-    for g in res["groups"]:
-        g = dict(g)
-        for k in ("sampled", "mean_action"):
-            g[k] = files.floats(g[k])
-        g["nan"] = np.asarray(g["nan"], bool)
-        g["nan_iteration"] = np.asarray(g["nan_iteration"], int)
-        g["metrics"] = {k.split("/", 2)[2]: v for k, v in metrics.items()
-                        if k.startswith(f"{g['task']}/{g['group']}/")}
-        g["run_dir"] = run_dir
-        g["static"] = next((c.get("static", {}) for c in cfg.get("groups", []) if c.get("name") == g["group"]), {})
-        groups.append(g)
-    return {"dirs": [run_dir], "preset": cfg.get("preset"), "reference": cfg.get("reference", {}),
-            "tasks": list(res["tasks"]), "random": res["random"], "groups": groups,
-            "device": res.get("device", "?"), "command": cfg.get("command", "")}
-
-
-_SEED_AXIS_FIELDS = ("sampled", "mean_action", "nan", "nan_iteration")  # [C, S] arrays
-
-
-def effective_static(g: dict[str, Any]) -> dict[str, Any]:
-    """The group's whole static configuration, defaults filled in, so that `num_envs=16` written out and
-    left at its default compare equal; the recorded dict itself where it does not validate (a run
-    directory from another version of the library)."""
-    try:
-        return config.default_static(g["algo"], g["task"], **g.get("static", {})).to_dict()
-    except (config.ConfigError, TypeError):
-        return dict(g.get("static", {}))
-
-
-def pool_seeds(kept: dict[str, Any], g: dict[str, Any]) -> dict[str, Any] | None:
-    """One task/group run twice with disjoint seeds -> one group over both seed sets, or None when the
-    two are not the same experiment (other configurations, static settings such as num_envs or
-    total_steps with defaults filled in, or metric lengths) or share a seed.
-
-    Every [C, S, ...] array is joined along the seed axis (1), seeds in order kept + g; the timing
-    adds both runs' compile, training and env steps; `run_dir` names both."""
-    same = (kept["labels"] == g["labels"] and kept["points"] == g["points"] and kept["algo"] == g["algo"]
-            and effective_static(kept) == effective_static(g) and set(kept["metrics"]) == set(g["metrics"])
-            and all(np.shape(kept["metrics"][k])[2:] == np.shape(g["metrics"][k])[2:] for k in kept["metrics"]))
-    if not same or set(kept["seeds"]) & set(g["seeds"]):
-        return None
-    out = dict(kept, seeds=list(kept["seeds"]) + list(g["seeds"]), run_dir=f"{kept['run_dir']} + {g['run_dir']}")
-    for k in _SEED_AXIS_FIELDS:
-        out[k] = np.concatenate([kept[k], g[k]], axis=1)
-    out["metrics"] = {k: np.concatenate([kept["metrics"][k], g["metrics"][k]], axis=1) for k in kept["metrics"]}
-    out["timing"] = {k: kept["timing"].get(k, 0) + g["timing"].get(k, 0)
-                     for k in ("compile_s", "run_s", "env_steps", "eval_s") if k in kept["timing"]}
-    return out
-
-
-def merge(runs: list[dict[str, Any]]) -> dict[str, Any]:
-    """Several runs of one preset (split by task, or more seeds of the same tasks) -> one.
-
-    A task/group seen in several runs is pooled over its seeds when the runs are the same experiment
-    with disjoint seeds (`pool_seeds`); otherwise the first run's group is kept, with a warning."""
-    presets = {r["preset"] for r in runs}
-    if len(presets) > 1:
-        warnings.warn(f"merging runs of different presets {sorted(map(str, presets))}")
-    out = {"dirs": [], "preset": runs[0]["preset"], "reference": runs[0]["reference"], "tasks": [],
-           "random": {}, "groups": [], "device": ", ".join(dict.fromkeys(r["device"] for r in runs)),
-           "command": "; ".join(r["command"] for r in runs)}
-    kept: dict[tuple[str, str], int] = {}  # (task, group) -> its index in out["groups"]
-    for r in runs:
-        out["dirs"] += r["dirs"]
-        for g in r["groups"]:
-            key = (g["task"], g["group"])
-            if key not in kept:
-                kept[key] = len(out["groups"])
-                out["groups"].append(g)
-                continue
-            first = out["groups"][kept[key]]
-            pooled = pool_seeds(first, g)
-            if pooled is None:
-                warnings.warn(f"{g['task']}/{g['group']} appears in several runs that are not the same "
-                              f"experiment with disjoint seeds; keeping {first['run_dir']}'s, not {g['run_dir']}'s")
-            else:
-                out["groups"][kept[key]] = pooled
-        for t in r["tasks"]:
-            if t not in out["tasks"]:
-                out["tasks"].append(t)
-                out["random"][t] = r["random"][t]
-    order = {t: i for i, t in enumerate(THESIS_TASKS)}
-    out["tasks"].sort(key=lambda t: order.get(t, len(order)))
-    return out
-
-
-def load(run_dirs: list[str], curves: bool = True) -> dict[str, Any]:
-    runs = [load_run(d, curves) for d in run_dirs]
-    return runs[0] if len(runs) == 1 else merge(runs)
-
 
 # ------------------------------------------------------------------------------------------ tables
 
@@ -339,6 +241,38 @@ def noninferiority_markdown(base, new, rows) -> str:
     return "\n".join(lines) + "\n"
 
 
+def kl_stats(metrics: dict[str, np.ndarray], c: int, hp: dict[str, Any]) -> dict[str, float]:
+    """KL per update in the direction the ramp bounds: the share of iterations (all seeds) with
+    KL <= 1.5 eps, its mean over the last 10% of iterations, and the share of minibatches with the ramp
+    active over the last 10%. metrics: [C, S, I] arrays."""
+    kl = metrics["kl_old_new" if hp.get("kl_direction", 0.0) > 0.5 else "kl"][c]  # [S, I]
+    tail = max(1, kl.shape[-1] // 10)
+    with np.errstate(invalid="ignore"):
+        return {"kl_within_1.5eps": float(np.mean(kl <= 1.5 * hp["eps"])),
+                "kl_last10": float(np.nanmean(kl[:, -tail:])),
+                "ramp_active_last10": float(np.nanmean(metrics["kl_ramp_active"][c][:, -tail:]))}
+
+
+def kl_markdown(data) -> list[str]:
+    """MMPO's KL per update against its bound (`kl_stats`), one row per configuration of the groups
+    loaded with curves; nothing for other algorithms or runs without metrics."""
+    rows = []
+    for g in data["groups"]:
+        if g["algo"] != "mmpo" or "kl" not in g["metrics"] or "kl_ramp_active" not in g["metrics"]:
+            continue
+        for c, (label, hp) in enumerate(zip(g["labels"], g["points"])):
+            st = kl_stats(g["metrics"], c, hp)
+            rows.append(f"| {task_name(g['task'])} | {label} | {st['kl_within_1.5eps']:.1%} | "
+                        f"{st['kl_last10']:.4f} | {st['ramp_active_last10']:.1%} |")
+    if not rows:
+        return []
+    return ["## MMPO's KL per update", "",
+            "KL in the direction the ramp bounds, all seeds: the share of iterations with KL <= 1.5 eps, its "
+            "mean over the last 10% of iterations, and the share of minibatches with the ramp active there.", "",
+            "| Task | configuration | KL <= 1.5 eps | KL, last 10% | ramp active, last 10% |",
+            "|---|---|---:|---:|---:|", *rows, ""]
+
+
 def _pm(m: float, s: float, bold: bool = False, digits: int = 2) -> str:
     if not math.isfinite(m):
         return "NaN"
@@ -364,7 +298,9 @@ def summary_markdown(data, rows=None, boot=None) -> str:
              f"Tasks: {', '.join(task_name(t) for t in data['tasks'])}; seeds per configuration: "
              f"{'/'.join(map(str, seeds))}; evaluation episodes per seed: {'/'.join(map(str, eps))}.  ",
              "Scores: mean ± std (ddof=0) over the seeds whose run stayed finite; bold: best per task."
-             + (f"  \nThesis numbers beside them: {data['reference']['title']}." if data["reference"].get("title") else ""),
+             + (f"  \nThesis numbers beside them: {data['reference']['title']}." if data["reference"].get("title") else "")
+             + (f"  \nUnfinished pieces, not in these tables: {', '.join(data['unfinished'])}."
+                if data.get("unfinished") else ""),
              ""]
     for key, title in (("sampled", "sampled actions (thesis protocol)"), ("mean_action", "mean action")):
         lines += [f"## Final return, {title}: mean ± std over seeds", "",
@@ -417,6 +353,7 @@ def summary_markdown(data, rows=None, boot=None) -> str:
                       f"{agree['spearman']:+.2f}; averages here {_num(agree['ours'][0])} to {_num(agree['ours'][1])}, "
                       f"the thesis' {_num(agree['thesis'][0])} to {_num(agree['thesis'][1])}; "
                       f"{agree['inside']} of {agree['n']} inside the thesis' range.", ""]
+    lines += kl_markdown(data)
     bad = [r for r in rows if r["nan_seeds"]]
     lines += ["## Non-finite runs", ""]
     if bad:
@@ -488,10 +425,11 @@ def normalized_csv(data, rows=None, boot=None) -> str:
 
 # ------------------------------------------------------------------------------------------- write
 
-def write_report(run_dir: str | list[str], out: str | None = None) -> list[str]:
-    """Write summary.md/.csv, normalized.csv and plots for one run (in place) or a merge (into `out`)."""
+def write_report(run_dir: str | list[str], out: str | None = None, partial: bool = False) -> list[str]:
+    """Write summary.md/.csv, normalized.csv and plots for one run (in place) or a merge (into `out`);
+    partial: the finished tasks of unfinished run directories too (`load_run`)."""
     dirs = [run_dir] if isinstance(run_dir, str) else list(run_dir)
-    data = load(dirs)
+    data = load(dirs, partial=partial)
     out = out or dirs[0]
     rows = final_rows(data)
     paths = []
@@ -528,9 +466,9 @@ def copy_configs(dirs: list[str], out: str) -> list[str]:
     return paths
 
 
-def console_summary(run_dir: str | list[str]) -> str:
+def console_summary(run_dir: str | list[str], partial: bool = False) -> str:
     dirs = [run_dir] if isinstance(run_dir, str) else list(run_dir)
-    data = load(dirs)
+    data = load(dirs, partial=partial)
     rows = final_rows(data)
     w = max(len(r["label"]) for r in rows)
     lines = [f"{'task':26s} {'configuration':{w}s} {'sampled':>22s} {'mean action':>22s}  notes"]
@@ -575,21 +513,32 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--baseline", nargs="+", metavar="RUN_DIR",
                     help="compare instead: is the run no worse than these (`noninferiority_rows`)? writes "
                          "comparison.md (into --out, default the first run directory) and prints it")
+    ap.add_argument("--partial", action="store_true",
+                    help="report the finished tasks of run directories whose sweep has not finished (the "
+                         "unfinished pieces are named in summary.md); needs --out, which (for one run "
+                         "directory) also becomes a run directory of the finished tasks; the run "
+                         "directories are left as they are")
     ap.add_argument("--margin", type=float, default=0.1,
                     help="non-inferiority margin, a share of each task's random-to-best span (default 0.1)")
     a = ap.parse_args(argv)
     if a.baseline is not None:
         return compare_main(a.run_dirs, a.baseline, a.out, a.margin)
+    if a.partial and a.out is None:
+        print("error: --partial needs --out DIR (the unfinished run directory is left as it is)", file=sys.stderr)
+        return 2
     try:
         out = a.out
         if out is None and len(a.run_dirs) > 1:
             preset = load_run(a.run_dirs[0])["preset"] or "runs"
             out = os.path.join(os.path.dirname(os.path.abspath(a.run_dirs[0])), f"merged-{preset}")
-        paths = write_report(a.run_dirs, out)
+        dirs, paths = a.run_dirs, []
+        if a.partial and len(dirs) == 1 and not os.path.exists(os.path.join(dirs[0], "results.json")):
+            paths, dirs = rundir.write_finished(dirs[0], out), [out]  # out: a run directory of the finished tasks
+        paths += write_report(dirs, out, partial=a.partial)
     except FileNotFoundError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
-    print(console_summary(a.run_dirs))
+    print(console_summary(dirs, partial=a.partial))
     print("wrote: " + ", ".join(paths))
     return 0
 

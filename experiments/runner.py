@@ -31,11 +31,10 @@ import warnings
 import jax
 import numpy as np
 
-from mmpo_jax import api, config, sharding
-from mmpo_jax.checkpoint import CheckpointError, Checkpointer
-
 from experiments import files, tensorboard
 from experiments.spec import NON_IDENTITY, SweepSpec, UsageError, differences
+from mmpo_jax import api, config, sharding
+from mmpo_jax.checkpoint import Checkpointer, CheckpointError
 
 STOP_ENV = "MMPO_SWEEP_STOP_AFTER_CHUNKS"
 PROCESS_ENV = "MMPO_SWEEP_PROCESS"
@@ -211,6 +210,8 @@ def merge_host_parts(parts: list[dict[str, np.ndarray]], C: int, S: int) -> dict
     t = np.stack([p["timing"] for p in parts])
     flat["timing"] = np.array([t[:, 0].max(), t[:, 1].max(), t[:, 2].sum(), t[:, 3].max()], np.float64)
     flat["devices"] = np.array([sum(int(p["devices"][0]) for p in parts), len(parts)], np.int64)
+    if "device_kind" in parts[0]:
+        flat["device_kind"] = parts[0]["device_kind"]
     return fold_part(flat, C, S)
 
 
@@ -316,6 +317,7 @@ def run_job(spec: SweepSpec, task: str, group, runs: range, ck_dir: str, progres
     part.update({f"eval/{k}": v for k, v in out.evaluation.items()})
     part["timing"] = np.array([t.compile_s, t.run_s, t.run_iters * static.steps_per_iter * r, out.eval_s], np.float64)
     part["devices"] = np.array([D, 1], np.int64)
+    part["device_kind"] = np.array(str(devices[0].device_kind))
     part["runs"] = np.asarray(runs, np.int64)
     sps = t.run_iters * static.steps_per_iter * r / t.run_s if t.run_s > 0 else float("nan")
     progress.say(f"[{tag}] done: {static.num_iterations} iterations, compile {t.compile_s:.1f} s, run {t.run_s:.1f} s "
@@ -487,9 +489,9 @@ def _run_sweep(spec: SweepSpec, progress: Progress, t_start: float, place: Place
 
 def finish(spec: SweepSpec, progress: Progress, t_start: float) -> None:
     """Every piece is finished: metrics.npz, results.json, the report and its summary on the console."""
-    from experiments import report
+    from experiments import report, rundir
 
-    assemble(spec.out)
+    rundir.assemble(spec.out, fallback_device=str(jax.devices()[0].device_kind))
     paths = report.write_report(spec.out)
     progress.say(f"total wall time {time.perf_counter() - t_start:.1f} s")
     progress.say(report.console_summary(spec.out))
@@ -524,7 +526,7 @@ def _run_share(spec, task, group, part_path, place: Placement, progress, stop) -
 
 def merge_parts(spec: SweepSpec, place: Placement, progress: Progress, poll_s: float = 5.0) -> None:
     """Process 0: wait until every host's part of every job exists, then merge each job's parts into
-    parts/<task>__<group>.npz (what `assemble` reads). MMPO_SWEEP_MERGE_TIMEOUT=seconds gives up
+    parts/<task>__<group>.npz (what `rundir.assemble` reads). MMPO_SWEEP_MERGE_TIMEOUT=seconds gives up
     (TimeoutError) instead of waiting for ever."""
     timeout = float(os.environ.get(MERGE_TIMEOUT_ENV) or "inf")
     t0, told = time.perf_counter(), -math.inf
@@ -554,34 +556,3 @@ def merge_parts(spec: SweepSpec, place: Placement, progress: Progress, poll_s: f
                          + ", ".join(os.path.relpath(p, spec.out) for p in missing[:4])
                          + (" ..." if len(missing) > 4 else ""))
         time.sleep(poll_s)
-
-
-def assemble(out: str) -> None:
-    """parts/* -> metrics.npz and results.json (what report.py reads)."""
-    with open(os.path.join(out, "config.json")) as f:
-        cfg = json.load(f)
-    metrics: dict[str, np.ndarray] = {}
-    groups, random = [], {}
-    for task in cfg["tasks"]:
-        with open(os.path.join(out, "parts", f"random__{task}.json")) as f:
-            random[task] = json.load(f)
-        for g in cfg["groups"]:
-            part = files.load_npz(os.path.join(out, "parts", f"{task}__{g['name']}.npz"))
-            for k, v in part.items():
-                if k.startswith("m/"):
-                    metrics[f"{task}/{g['name']}/{k[2:]}"] = v
-            nan = part["m/nan"][:, :, -1] > 0
-            ev_bad = ~np.isfinite(part["eval/sampled_return"]) | ~np.isfinite(part["eval/mean_action_return"])
-            first = np.where(nan, np.argmax(part["m/nan"] > 0, axis=2) + 1, -1)
-            compile_s, run_s, steps, eval_s = part["timing"].tolist()
-            devices, hosts = part["devices"].tolist() if "devices" in part else (1, 1)
-            groups.append({"task": task, "group": g["name"], "algo": g["algo"], "labels": g["labels"],
-                           "points": g["points"], "seeds": cfg["seeds"],
-                           "sampled": part["eval/sampled_return"], "mean_action": part["eval/mean_action_return"],
-                           "nan": nan | ev_bad, "nan_iteration": first,
-                           "timing": {"compile_s": compile_s, "run_s": run_s, "env_steps": steps,
-                                      "eval_s": eval_s, "devices": devices, "hosts": hosts}})
-    files.atomic_savez(os.path.join(out, "metrics.npz"), metrics)
-    files.atomic_write_json(os.path.join(out, "results.json"), {
-        "preset": cfg.get("preset"), "tasks": cfg["tasks"], "seeds": cfg["seeds"], "random": random,
-        "groups": groups, "device": str(jax.devices()[0].device_kind), "reference": cfg.get("reference", {})})

@@ -1,21 +1,42 @@
 """`python -m experiments.worker_child TASK GROUP WORD...`: one worker of `workers=N`
 (experiments/workers.py starts it): the piece TASK x GROUP of the sweep the words describe, on one
-device, with relayed progress lines and no report."""
+device, with relayed progress lines and no report. It ends itself (SIGKILL) when the parent is
+gone, killed or not: its work since the last checkpoint goes, as in a killed sweep, and the card is
+free for the rerun that resumes it."""
 
 from __future__ import annotations
 
+import os
+import signal
 import sys
+import threading
+import time
 
 from mmpo_jax import xla_flags
 from mmpo_jax.config import ConfigError
 
 from experiments import runner
-from experiments.workers import pieces
+from experiments.workers import PARENT_ENV, pieces
+
+
+def watch_parent(parent: int, poll_s: float = 0.5) -> threading.Thread:
+    """A daemon thread that SIGKILLs this process once its parent process is no longer `parent`
+    (it died and this one was adopted); it runs while XLA computes, which releases the GIL."""
+    def watch():
+        while os.getppid() == parent:
+            time.sleep(poll_s)
+        os.kill(os.getpid(), signal.SIGKILL)
+
+    t = threading.Thread(target=watch, name="watch-parent", daemon=True)
+    t.start()
+    return t
 
 
 def main(argv: list[str]) -> int:
     """Run one piece; exit status 2 for words that do not parse or a piece the sweep does not have."""
     task, group, words = argv[0], argv[1], argv[2:]
+    if os.environ.get(PARENT_ENV, "").isdigit():
+        watch_parent(int(os.environ[PARENT_ENV]))
     xla_flags.enable_loop_command_buffers()
     from experiments import sweep
 

@@ -7,7 +7,8 @@ only=...)`, with the task's random baseline when its group is the first), the ne
 and relays their lines (tagged [task/group]; progress lines in place on a terminal, after a count
 of pieces done and running). Then `runner.finish` writes the report, as one process would. A
 failed or killed piece is named, the others go on, the parent exits non-zero, and the same
-command resumes it. On a GPU each child gets one device and XLA_PYTHON_CLIENT_MEM_FRACTION = F / N
+command resumes it. A worker whose parent is gone (killed outright, say by `timeout -k`) ends
+itself within a second (`worker_child.watch_parent`), so the card is free for that rerun. On a GPU each child gets one device and XLA_PYTHON_CLIENT_MEM_FRACTION = F / N
 (F: that variable where set, else 0.9); they share the card through an MPS control daemon (its
 folders in a temporary folder under /tmp) where `nvidia-cuda-mps-control` starts and serves a JAX
 client (or the daemon of CUDA_MPS_PIPE_DIRECTORY where set), else as plain processes.
@@ -39,6 +40,7 @@ from experiments.spec import SweepSpec, UsageError
 MAX_AUTO = 8
 PIECE_STOP_ENV = "MMPO_SWEEP_STOP_PIECE"
 MEM_FRACTION_ENV = "XLA_PYTHON_CLIENT_MEM_FRACTION"
+PARENT_ENV = "MMPO_SWEEP_PARENT"  # the parent's pid: a worker ends itself once that process is gone
 CUDA_PLUGINS = ("jax_cuda12_plugin", "jax_cuda13_plugin")
 
 
@@ -244,7 +246,7 @@ def _schedule(spec, todo, count, env, console, environ) -> tuple[list[tuple[str,
             try:
                 while pending and len(running) < count and not signals:
                     task, group = pending.pop(0)
-                    child = dict(env)
+                    child = dict(env, **{PARENT_ENV: str(os.getpid())})
                     if stop_hook and stop_hook[0] == f"{task}/{group}":
                         child[runner.STOP_ENV] = stop_hook[1]
                     running.append(Worker(spec, task, group, child, console))

@@ -1,6 +1,5 @@
 """Tests for mmpo_jax.losses: hand values, ramp gradients, beta = +inf, jit/vmap, shapes."""
 
-import math
 
 import chex
 import jax

@@ -171,6 +171,86 @@ def test_curve_carries_returns_forward_and_drops_nan_seeds(tmp_path):
     assert m[4] == pytest.approx(np.mean(y[1:, 4]))            # seed 0 is NaN from iteration 4 on
 
 
+def fake_parts(path, tasks, finished, sampled, random, device_kind="NVIDIA H100 80GB HBM3", iters=4):
+    """A table3.4 run directory of `tasks` as an unfinished sweep leaves it: parts/ for `finished`
+    only (sampled[task] = [C=2, S=3]), no results.json."""
+    fake_run(str(path / "template"), tasks, {t: sampled.get(t, [[0.0] * 3] * 2) for t in tasks}, random)
+    cfg = json.loads((path / "template" / "config.json").read_text())
+    d = path / "run"
+    os.makedirs(d / "parts")
+    atomic_write_json(str(d / "config.json"), cfg)
+    for t in finished:
+        s = np.asarray(sampled[t], np.float32)
+        part = {"m/nan": np.zeros((2, 3, iters), np.float32), "m/kl": np.full((2, 3, iters), 0.01, np.float32),
+                "m/env_steps": np.broadcast_to(np.arange(1, iters + 1) * 1e3, (2, 3, iters)).astype(np.float32),
+                "m/episode_return": np.ones((2, 3, iters), np.float32),
+                "eval/sampled_return": s, "eval/mean_action_return": s + 1,
+                "timing": np.array([1.0, 2.0, 6000.0, 0.1]), "devices": np.array([1, 1]),
+                "device_kind": np.array(device_kind)}
+        atomic_savez(str(d / "parts" / f"{t}__mmpo.npz"), part)
+        atomic_write_json(str(d / "parts" / f"random__{t}.json"),
+                          {"mean": random[t], "per_seed": [random[t]] * 3, "episodes": 20})
+    return d
+
+
+def test_partial_report_of_an_unfinished_sweep(tmp_path, capsys):
+    """--partial: the finished tasks' tables, the unfinished pieces named, the device the parts
+    recorded; the run directory is left without results.json, so its sweep still resumes."""
+    d = fake_parts(tmp_path, ["hopper", "reacher"], ["hopper"], SAMPLED, RANDOM)
+    assert report.main([str(d), "--out", str(tmp_path / "x")]) == 2  # not finished: says so ...
+    assert "--partial" in capsys.readouterr().err
+    assert report.main([str(d), "--partial"]) == 2  # ... and --partial writes elsewhere only
+    assert "--partial needs --out" in capsys.readouterr().err
+    assert report.main([str(d), "--partial", "--out", str(tmp_path / "rep")]) == 0
+    md = (tmp_path / "rep" / "summary.md").read_text()
+    assert "Device: NVIDIA H100 80GB HBM3" in md
+    assert f"Unfinished pieces, not in these tables: {d}: reacher/mmpo." in md
+    assert "Hopper-v2" in md and "Reacher-v2" not in md
+    rows = {r["label"]: r for r in report.final_rows(report.load([str(d)], partial=True)) if r["task"] == "hopper"}
+    assert rows[MMPO]["sampled_mean"] == pytest.approx(20.0) and rows[ENT]["sampled_mean"] == pytest.approx(50.0)
+    assert sorted(os.listdir(d)) == ["config.json", "parts"]
+    rep = report.load([str(tmp_path / "rep")])  # --out: a run directory of the finished tasks
+    assert rep["tasks"] == ["hopper"] and rep["unfinished"] == [f"{d}: reacher/mmpo"]
+    none = fake_parts(tmp_path / "none", ["hopper"], [], SAMPLED, RANDOM)
+    assert report.main([str(none), "--partial", "--out", str(tmp_path / "rep2")]) == 2
+    assert "has no finished task yet (unfinished: hopper/mmpo)" in capsys.readouterr().err
+
+
+def test_assemble_records_the_parts_device(tmp_path):
+    """rundir.assemble: results.json of a finished sweep names the device its parts ran on; parts
+    without one take the fallback."""
+    from experiments import rundir
+
+    d = fake_parts(tmp_path, ["hopper"], ["hopper"], SAMPLED, RANDOM)
+    rundir.assemble(str(d), fallback_device="cpu")
+    res = json.loads((d / "results.json").read_text())
+    assert res["device"] == "NVIDIA H100 80GB HBM3" and "unfinished" not in res
+    assert res["groups"][0]["sampled"] == SAMPLED["hopper"]
+    old = fake_parts(tmp_path / "old", ["hopper"], ["hopper"], SAMPLED, RANDOM)
+    p = old / "parts" / "hopper__mmpo.npz"
+    part = dict(np.load(p))
+    del part["device_kind"]
+    atomic_savez(str(p), part)
+    assert rundir.collect(str(old), fallback_device="cpu")[1]["device"] == "cpu"
+    assert rundir.collect(str(old))[1]["device"] == rundir.UNRECORDED
+
+
+def test_kl_section_shares_of_iterations_within_the_bound(tmp_path):
+    """summary.md's KL table: per configuration the share of (seed, iteration) with KL <= 1.5 eps, the
+    last-10% mean, the ramp's last-10% activity; absent without the ramp metric."""
+    d = fake_run(str(tmp_path / "r"), ["hopper"], {"hopper": SAMPLED["hopper"]}, RANDOM, iters=10)
+    data = report.load([d])
+    assert report.kl_markdown(data) == []  # fake_run records no kl_ramp_active
+    g = data["groups"][0]
+    kl = np.full((2, 3, 10), 0.01)
+    kl[0, 0, :4] = 0.03  # eps 0.015: 4 of 30 iterations above 0.0225; eps 0.02 (bound 0.03): none
+    kl[1, :, -1] = 0.02
+    g["metrics"] = {"kl": kl, "kl_ramp_active": np.broadcast_to([[[0.0]], [[0.5]]], (2, 3, 10))}
+    rows = [r for r in report.kl_markdown(data) if r.startswith("| Hopper")]
+    assert rows == [f"| Hopper-v2 | {MMPO} | 86.7% | 0.0100 | 0.0% |",
+                    f"| Hopper-v2 | {ENT} | 100.0% | 0.0200 | 50.0% |"]
+
+
 def test_missing_files_exit_2(tmp_path, capsys):
     assert report.main([str(tmp_path)]) == 2
     assert "not a finished run directory" in capsys.readouterr().err

@@ -133,6 +133,41 @@ def test_interrupt_reaches_every_worker_and_starts_no_more(monkeypatch, capsys):
     assert [w.proc.returncode for w in started] == [130, 130]
 
 
+def _state(pid: int) -> str:
+    """The process's state letter in /proc ("gone" once reaped; "Z" a zombie not yet reaped)."""
+    try:
+        with open(f"/proc/{pid}/stat") as f:
+            return f.read().rsplit(")", 1)[1].split()[0]
+    except FileNotFoundError:
+        return "gone"
+
+
+@pytest.mark.parametrize("watch", [True, False], ids=["watched", "unwatched"])
+def test_worker_ends_when_its_parent_is_killed(watch, child_env):
+    """A parent killed outright (a `timeout -k` SIGKILL) leaves no worker holding the card: the
+    watched child ends within seconds; the unwatched control outlives its parent."""
+    import time
+
+    grandchild = ("import os, time\nfrom experiments import worker_child\n"
+                  + ("worker_child.watch_parent(os.getppid(), 0.05)\n" if watch else "")
+                  + "print('ready', flush=True)\ntime.sleep(60)")
+    code = ("import subprocess, sys, time\n"
+            f"c = subprocess.Popen([sys.executable, '-c', {grandchild!r}], stdout=subprocess.PIPE, text=True)\n"
+            "c.stdout.readline()\nprint(c.pid, flush=True)\ntime.sleep(60)")
+    parent = subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE, text=True,
+                              env=child_env({"JAX_PLATFORMS": "cpu"}))
+    pid = int(parent.stdout.readline())
+    parent.kill()
+    parent.wait()
+    t0 = time.perf_counter()
+    while _state(pid) not in ("gone", "Z") and time.perf_counter() - t0 < (20 if watch else 1.5):
+        time.sleep(0.05)
+    ended = _state(pid) in ("gone", "Z")
+    if not ended:
+        os.kill(pid, 9)
+    assert ended == watch
+
+
 # ------------------------------------------------------------------------------------ end to end
 
 @pytest.fixture(scope="module")
@@ -215,6 +250,10 @@ def test_killed_worker_resumes(cli, reference):
     d = cli.root / "killed"
     assert (d / "parts" / "point_mass__mmpo.npz").exists() and not (d / "parts" / "point_mass__ppo.npz").exists()
     assert (d / "checkpoints" / "point_mass__ppo" / "2").is_dir() and not (d / "results.json").exists()
+    rep = subprocess.run([sys.executable, "-m", "experiments.report", str(d), "--partial", "--out", str(d / "rep")],
+                         capture_output=True, text=True, timeout=120)
+    assert rep.returncode == 2 and "has no finished task yet (unfinished: point_mass/ppo)" in rep.stderr
+    assert not (d / "rep").exists() and not (d / "results.json").exists()
 
     p = cli(["out=killed", "workers=2"])
     assert p.returncode == 0, p.stdout[-2000:] + p.stderr[-3000:]
