@@ -167,6 +167,21 @@ def test_capped_tasks_count_only_rows_at_their_cap():
     assert "1" not in out["raw"]["reacher"] and out["raw"]["reacher"]["4096"]["sps"] == 5e5
 
 
+def test_default_shape_ratio_is_its_own_key():
+    """A train row at 6 runs x 16 envs of MMPO on inverted_pendulum gives default_shape_ratio and does
+    not replace tasks.inverted_pendulum (measured at another shape); without one it is missing."""
+    ip = dict(algo="mmpo", runs=48, num_envs=4, opt={"iterations": 1})  # IP: the solver cap of one iteration
+    docs = [("wide.json", _throughput_doc(H100, train={"inverted_pendulum": _train_row(1000.0, 870.0, "2026-12-21T01:00:00", **ip)})),
+            ("default.json", _throughput_doc(H100, train={"inverted_pendulum": _train_row(
+                1000.0, 752.0, "2026-12-22T01:00:00", algo="mmpo", runs=6, num_envs=16, batch=96, opt={"iterations": 1})}))]
+    out = latest.collect(docs)
+    assert out["default_shape_ratio"] == pytest.approx(0.752) and out["default_shape"]["source"] == "default.json"
+    assert out["tasks"]["inverted_pendulum"]["source"] == "wide.json"
+    assert "default_shape_ratio" not in out["missing"] and "table3_4_one_command_wall_s" in out["missing"]
+    assert "(6 runs x 16 envs, inverted_pendulum): train 752 / raw 1,000 steps/s = 0.752" in latest.markdown(out)
+    assert "default_shape_ratio" in latest.collect(docs[:1])["missing"]
+
+
 def test_markdown_keeps_a_ratio_just_under_the_bar_and_names_table3_4_source():
     """0.848 must not print as 0.85; Table 3.4's line names the log it came from."""
     out = {"device": "NVIDIA H100 80GB HBM3", "jax_version": "0.11.2", "date": "2026-12-21", "raw": {},

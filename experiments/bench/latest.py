@@ -15,6 +15,10 @@ section, the newest error-free entry measured at the library's defaults:
     brax_ppo_ls8.halfcheetah.sps        brax's PPO trainer, this library's ls_iterations=8 on its env
     ours_ppo_same_config.halfcheetah.sps
     table3_4_wall_s (+ table3_4: the bench's total row, measured or labelled a projection)
+    default_shape_ratio (+ default_shape): train over raw for MMPO at the shape of the mission's command,
+        6 runs x 16 envs on inverted_pendulum (`experiments.bench train runs=6 num_envs=16`)
+    table3_4_one_command_wall_s: the plain `python -m experiments.sweep preset=table3.4` (no bench
+        mode measures it; missing until one does)
     missing: the keys no source provided (never filled in by hand)
 
 t34_log: an `experiments.bench table3_4` log whose results file is not among the sources; Table
@@ -40,6 +44,7 @@ TASK_KEYS = REQUIRED_TASK_KEYS + ("ratio", "raw_compile_s", "raw_first_call_s", 
                                   "train_s_per_iteration", "num_envs", "runs", "algo", "measured_at")
 PPO_SECTIONS = {"brax_ppo_brax_solver": "brax_ppo", "brax_ppo": "brax_ppo_ls8",
                 "ours_ppo_same_config": "ours_ppo_same_config"}
+DEFAULT_SHAPE = {"task": "inverted_pendulum", "algo": "mmpo", "runs": 6, "num_envs": 16}
 SEVEN = ("inverted_pendulum", "inverted_double_pendulum", "reacher", "swimmer", "hopper", "walker2d",
          "halfcheetah")
 
@@ -141,6 +146,10 @@ def collect(docs, device=None):
                     or not _default_solver(task, row)):
                 continue  # failed, or a lever's measurement (not the library's default)
             entry = {k: row[k] for k in TASK_KEYS if k in row}
+            if all(dict(row, task=task).get(k) == v for k, v in DEFAULT_SHAPE.items()):
+                if _newer(entry, out.get("default_shape")):  # the mission's shape: its own key, not tasks.<task>
+                    out["default_shape"] = dict(entry, task=task, source=path)
+                continue
             if _newer(entry, out["tasks"].get(task)):
                 out["tasks"][task] = dict(entry, source=path)
         for section, name in PPO_SECTIONS.items():
@@ -156,6 +165,8 @@ def collect(docs, device=None):
     if "table3_4" in out and out["table3_4"].get("table3_4_wall_s") is not None:  # None: no figure (bench)
         out["table3_4_wall_s"] = out["table3_4"]["table3_4_wall_s"]
         out["table3_4_wall_s_measured"] = bool(out["table3_4"].get("measured"))
+    if out.get("default_shape", {}).get("ratio") is not None:
+        out["default_shape_ratio"] = out["default_shape"]["ratio"]
     b, o = out.get("brax_ppo", {}).get("halfcheetah"), out.get("ours_ppo_same_config", {}).get("halfcheetah")
     if b and o:
         out["ppo_speedup_vs_brax"] = o["sps"] / b["sps"]
@@ -209,8 +220,7 @@ def missing_keys(out):
     for name in ("brax_ppo", "ours_ppo_same_config"):
         if "halfcheetah" not in out.get(name, {}):
             miss.append(f"{name}.halfcheetah.sps")
-    if "table3_4_wall_s" not in out:
-        miss.append("table3_4_wall_s")
+    miss += [k for k in ("table3_4_wall_s", "default_shape_ratio", "table3_4_one_command_wall_s") if k not in out]
     return miss
 
 
@@ -251,6 +261,9 @@ def markdown(out):
         f"{out['table3_4_wall_s']:.0f} s ({'measured' if out.get('table3_4_wall_s_measured') else 'PROJECTED'})"
         if "table3_4_wall_s" in out else "not measured") + (f"; {t34.get('note')}" if t34 and t34.get("note") else "")
         + (f"; from {t34['source']}" if t34 and t34.get("source") else "")]
+    d = out.get("default_shape")
+    lines += ["", "MMPO at the mission's shape (6 runs x 16 envs, inverted_pendulum): " + (
+        f"train {d['train_sps']:,.0f} / raw {d['raw_sps']:,.0f} steps/s = {d['ratio']:.3f}" if d else "not measured")]
     lines += ["", "Missing: " + (", ".join(out["missing"]) if out["missing"] else "nothing"), ""]
     return "\n".join(lines)
 
