@@ -5,7 +5,9 @@ from run directories by a fixed rule.
     python -m experiments.ablation RUN_DIR [RUN_DIR ...] --factor integrator --out DIR
 
 The first decides every factor in turn; `--factor F` compares F's two levels alone, every other factor
-at the library's current default (arms added to a decided grid). Directories committed without their
+at the library's current default (arms added to a decided grid). An earlier ablation.json may stand
+among the run directories: its arms (per-seed scores, KL statistics) pool with the new directories'
+arms, so more seeds can join an analysis whose run directories are gone. Directories committed without their
 curves (metrics.npz) give scores without KL statistics; an arm split over several directories (seed
 sets) is pooled.
 
@@ -181,15 +183,51 @@ def thesis_markdown(all_arms, defaults: dict[str, Any], random: dict[str, float]
     return lines + [""]
 
 
+def _earlier(path: str) -> dict[str, Any]:
+    """An earlier `ablation.json` given among the run directories: its arms (per run directory, as
+    loaded then), random baselines, device, directories and their commands."""
+    with open(path) as f:
+        prior = json.load(f)
+    if "arms" not in prior:
+        raise ValueError(f"{path} is not an ablation.json of experiments.ablation (no 'arms')")
+    # arms written before a factor existed ran at its first level (Euler before `integrator`)
+    first = {f: levels[0] for f, levels in ALTERNATIVES.items()}
+    return {"arms": [{**first, "num_envs": None, **x, "scores": np.asarray(x["scores"], float)}
+                     for x in prior["arms"]],
+            "random": prior["random"], "device": prior["device"], "dirs": list(prior.get("dirs", [path])),
+            "commands": list(prior.get("commands", []))}
+
+
+def _dir_arms(run_dir: str) -> tuple[list[dict[str, Any]], dict[str, float], str]:
+    """One run directory's arms, random baselines and device. One by one: arms of a task live in
+    several directories; a directory committed without its curves (metrics.npz) gives scores, no KL
+    statistics."""
+    r = report.load([run_dir], curves=os.path.exists(os.path.join(run_dir, "metrics.npz")))
+    return arms(r), {t: r["random"][t]["mean"] for t in r["tasks"]}, r["device"]
+
+
 def _load(run_dirs: list[str]) -> tuple[list[dict[str, Any]], dict[str, Any]]:
-    """All arms of the run directories, and their random baselines and devices."""
-    # one by one: arms of a task live in several directories; a directory committed without its
-    # curves (metrics.npz) gives scores, no KL statistics
-    runs = [report.load([d], curves=os.path.exists(os.path.join(d, "metrics.npz"))) for d in run_dirs]
-    all_arms = [x for r in runs for x in arms(r)]
-    data = {"random": {t: r["random"][t]["mean"] for r in runs for t in r["tasks"]},
-            "device": ", ".join(dict.fromkeys(r["device"] for r in runs))}
-    return all_arms, data
+    """All arms of the run directories (or earlier ablation.json files, whose arms pool with the new
+    ones), and their random baselines, devices, directories and commands."""
+    all_arms, random, devices, dirs, commands = [], {}, [], [], []
+    for d in run_dirs:
+        if d.endswith(".json"):
+            prior = _earlier(d)
+            all_arms += prior["arms"]
+            random.update(prior["random"])
+            devices.append(prior["device"])
+            dirs += prior["dirs"]
+            commands += prior["commands"]
+            continue
+        d_arms, d_random, device = _dir_arms(d)
+        all_arms += d_arms
+        random.update(d_random)
+        devices.append(device)
+        dirs.append(d)
+        with open(os.path.join(d, "config.json")) as cfg:
+            commands.append(json.load(cfg).get("command", ""))
+    return all_arms, {"random": random, "device": ", ".join(dict.fromkeys(devices)), "dirs": dirs,
+                      "commands": commands}
 
 
 def library_defaults() -> dict[str, Any]:
@@ -210,11 +248,8 @@ def analyse_factor(run_dirs: list[str], factor: str) -> dict[str, Any]:
     b = next(level for level in ALTERNATIVES[factor] if level != a)
     r = compare([x for x in all_arms if x["algo"] == "mmpo"], data["random"], factor, a, b,
                 {k: v for k, v in d.items() if k != factor})
-    commands = []
-    for run_dir in run_dirs:
-        with open(os.path.join(run_dir, "config.json")) as cfg:
-            commands.append(json.load(cfg).get("command", ""))
-    return {"device": data["device"], "dirs": run_dirs, "commands": commands, "factor": factor, "comparisons": [r],
+    return {"device": data["device"], "dirs": data["dirs"], "commands": data["commands"], "factor": factor,
+            "comparisons": [r],
             "defaults": {**d, factor: r["choice"]}, "library_defaults": d, "random": data["random"],
             "arms": [{k: (v.tolist() if isinstance(v, np.ndarray) else v) for k, v in x.items()} for x in all_arms]}
 
@@ -245,7 +280,7 @@ def factor_readme(result: dict[str, Any]) -> str:
 def analyse(run_dirs: list[str]) -> dict[str, Any]:
     all_arms, data = _load(run_dirs)
     base_ctx = {"data": "vecnormalize", "mean_output": "linear", "integrator": "euler"}
-    out = {"device": data["device"], "dirs": run_dirs, "comparisons": []}
+    out = {"device": data["device"], "dirs": data["dirs"], "comparisons": []}
     mmpo_arms = [x for x in all_arms if x["algo"] == "mmpo"]
     fppo_arms = [x for x in all_arms if x["algo"] == "fppo"]
     sched = compare(mmpo_arms, data["random"], "lr_decay", 0.0, 1.0, base_ctx)

@@ -96,7 +96,7 @@ def test_one_factor_at_the_library_defaults_names_its_runs_and_decides(tmp_path,
         (tmp_path / f"r{k}").mkdir()
         (tmp_path / f"r{k}" / "config.json").write_text(json.dumps({"command": f"python -m experiments.sweep run{k}"}))
         dirs.append(str(tmp_path / f"r{k}"))
-    monkeypatch.setattr(ablation, "_load", lambda run_dirs: (arms, {"random": RANDOM, "device": "cpu"}))
+    monkeypatch.setattr(ablation, "_dir_arms", lambda d: (arms if d == dirs[0] else [], RANDOM, "cpu"))
     result = ablation.analyse_factor(dirs, "integrator")
     r = result["comparisons"][0]
     assert (r["a"], r["b"], r["choice"]) == ("euler", "rk4", "rk4") and len(r["cells"]) == 2
@@ -107,3 +107,31 @@ def test_one_factor_at_the_library_defaults_names_its_runs_and_decides(tmp_path,
     assert "`integrator`: **rk4**" in text and "Environments per run: 16." in text
     with pytest.raises(ValueError, match="--factor 'hidden': valid choices: lr_decay, kl_direction"):
         ablation.analyse_factor(dirs, "hidden")
+
+
+def test_an_earlier_ablation_json_pools_with_new_run_directories(tmp_path, monkeypatch):
+    """An ablation.json among the inputs: its arms join the new directory's (seeds summed, scores
+    concatenated), its commands and directories are listed first; arms written before a factor
+    existed count at the factor's first level."""
+    import json
+
+    rng = np.random.default_rng(5)
+    old = [{**arm("a", {"lr_decay": 1.0, "integrator": i}, rng.normal(m, 2, 12)), "seeds": 12, "num_envs": 16}
+           for i, m in (("euler", 100), ("rk4", 101))]
+    legacy = {k: v for k, v in arm("a", {"lr_decay": 1.0}, [100.0] * 6).items() if k != "integrator"}
+    prior = {"device": "cpu", "dirs": ["gone/euler", "gone/rk4"], "commands": ["cmd euler", "cmd rk4"],
+             "random": RANDOM, "arms": [{**x, "scores": x["scores"].tolist()} for x in old]
+             + [{**legacy, "scores": legacy["scores"].tolist(), "seeds": 6}]}
+    (tmp_path / "ablation.json").write_text(json.dumps(prior))
+    (tmp_path / "new").mkdir()
+    (tmp_path / "new" / "config.json").write_text(json.dumps({"command": "cmd new rk4"}))
+    new = [{**arm("a", {"lr_decay": 1.0, "integrator": "rk4"}, rng.normal(101, 2, 12)), "seeds": 12, "num_envs": 16}]
+    monkeypatch.setattr(ablation, "_dir_arms", lambda d: (new, RANDOM, "cpu"))
+    result = ablation.analyse_factor([str(tmp_path / "ablation.json"), str(tmp_path / "new")], "integrator")
+    cell = result["comparisons"][0]["cells"][0]
+    assert (cell["n_a"], cell["n_b"]) == (18, 24)  # Euler: 12 + the 6 legacy seeds; RK4: 12 + 12
+    assert result["commands"] == ["cmd euler", "cmd rk4", "cmd new rk4"]
+    assert result["dirs"] == ["gone/euler", "gone/rk4", str(tmp_path / "new")]
+    (tmp_path / "bad.json").write_text("{}")
+    with pytest.raises(ValueError, match="not an ablation.json"):
+        ablation.analyse_factor([str(tmp_path / "bad.json")], "integrator")
