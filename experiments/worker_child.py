@@ -12,11 +12,7 @@ import sys
 import threading
 import time
 
-from mmpo_jax import xla_flags
-from mmpo_jax.config import ConfigError
-
-from experiments import runner
-from experiments.workers import PARENT_ENV, pieces
+PARENT_ENV = "MMPO_SWEEP_PARENT"  # the parent's pid (experiments.workers sets it)
 
 
 def watch_parent(parent: int, poll_s: float = 0.5) -> threading.Thread:
@@ -37,6 +33,13 @@ def main(argv: list[str]) -> int:
     task, group, words = argv[0], argv[1], argv[2:]
     if os.environ.get(PARENT_ENV, "").isdigit():
         watch_parent(int(os.environ[PARENT_ENV]))
+    # imported here: `watch_parent` alone (its test) needs neither jax nor the runner
+    from mmpo_jax import xla_flags
+    from mmpo_jax.config import ConfigError
+
+    from experiments import runner
+    from experiments.workers import pieces
+
     xla_flags.enable_loop_command_buffers()
     from experiments import sweep
 

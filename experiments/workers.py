@@ -36,11 +36,11 @@ from mmpo_jax import sharding
 
 from experiments import runner
 from experiments.spec import SweepSpec, UsageError
+from experiments.worker_child import PARENT_ENV
 
 MAX_AUTO = 8
 PIECE_STOP_ENV = "MMPO_SWEEP_STOP_PIECE"
 MEM_FRACTION_ENV = "XLA_PYTHON_CLIENT_MEM_FRACTION"
-PARENT_ENV = "MMPO_SWEEP_PARENT"  # the parent's pid: a worker ends itself once that process is gone
 CUDA_PLUGINS = ("jax_cuda12_plugin", "jax_cuda13_plugin")
 
 

@@ -10,7 +10,7 @@ import sys
 import numpy as np
 import pytest
 
-from experiments import runner, sweep, worker_child, workers
+from experiments import report, runner, sweep, worker_child, workers
 from experiments.files import load_npz
 
 from tests import toy
@@ -241,7 +241,7 @@ def test_two_workers_equal_one_process(cli, reference):
 
 
 @pytest.mark.slow
-def test_killed_worker_resumes(cli, reference):
+def test_killed_worker_resumes(cli, reference, capsys):
     hook = {workers.PIECE_STOP_ENV: "point_mass/ppo=1:kill"}  # SIGKILL right after its first checkpoint
     p = cli(["out=killed", "workers=2"], hook)
     assert p.returncode == 1, p.stdout[-2000:] + p.stderr[-3000:]
@@ -250,9 +250,8 @@ def test_killed_worker_resumes(cli, reference):
     d = cli.root / "killed"
     assert (d / "parts" / "point_mass__mmpo.npz").exists() and not (d / "parts" / "point_mass__ppo.npz").exists()
     assert (d / "checkpoints" / "point_mass__ppo" / "2").is_dir() and not (d / "results.json").exists()
-    rep = subprocess.run([sys.executable, "-m", "experiments.report", str(d), "--partial", "--out", str(d / "rep")],
-                         capture_output=True, text=True, timeout=120)
-    assert rep.returncode == 2 and "has no finished task yet (unfinished: point_mass/ppo)" in rep.stderr
+    assert report.main([str(d), "--partial", "--out", str(d / "rep")]) == 2  # nothing finished to report
+    assert "has no finished task yet (unfinished: point_mass/ppo)" in capsys.readouterr().err
     assert not (d / "rep").exists() and not (d / "results.json").exists()
 
     p = cli(["out=killed", "workers=2"])
