@@ -99,9 +99,12 @@ def write_finished(run_dir: str, out: str) -> list[str]:
     return paths
 
 
-def assemble(out: str, fallback_device: str | None = None) -> None:
-    """parts/* -> metrics.npz and results.json (what report.py reads); every piece must be finished."""
+def assemble(out: str, fallback_device: str | None = None, wall: dict | None = None) -> None:
+    """parts/* -> metrics.npz and results.json (what report.py reads); every piece must be finished.
+    wall: the finishing invocation's {"wall_s", "one_invocation"} (`runner.finish`), kept as "wall"."""
     metrics, results = collect(out, fallback_device=fallback_device)
+    if wall is not None:
+        results["wall"] = wall
     files.atomic_savez(os.path.join(out, "metrics.npz"), metrics)
     files.atomic_write_json(os.path.join(out, "results.json"), results)
 

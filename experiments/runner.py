@@ -389,13 +389,16 @@ def _raise_interrupt(signum, frame):
     raise KeyboardInterrupt(f"signal {signum}")
 
 
-def prepare_run_dir(spec: SweepSpec) -> None:
-    """Create the run directory and its config.json (kept when it exists); exit 2 when it cannot be written."""
+def prepare_run_dir(spec: SweepSpec) -> bool:
+    """Create the run directory and its config.json (kept when it exists); exit 2 when it cannot be
+    written. Returns whether config.json is new: this invocation then computes every piece itself."""
     cfg_path = os.path.join(spec.out, "config.json")
     try:
         os.makedirs(spec.out, exist_ok=True)
-        if not os.path.exists(cfg_path):
-            files.atomic_write_json(cfg_path, spec.to_json())
+        if os.path.exists(cfg_path):
+            return False
+        files.atomic_write_json(cfg_path, spec.to_json())
+        return True
     except OSError as e:
         print(f"error: out={spec.out} cannot be written ({e.strerror or e}); choose another out=", file=sys.stderr)
         raise SystemExit(2)
@@ -412,13 +415,13 @@ def run_sweep(spec: SweepSpec, only: tuple[str, str] | None = None) -> int:
         print(f"error: {e}", file=sys.stderr)
         raise SystemExit(2)
     t_start = time.perf_counter()
-    prepare_run_dir(spec)
+    fresh = prepare_run_dir(spec)
     if spec.tensorboard and only is None:
         progress.say(f"live curves: tensorboard --logdir {os.path.join(spec.out, tensorboard.SUBDIR)}")
     main_thread = threading.current_thread() is threading.main_thread()
     old_handler = signal.signal(signal.SIGTERM, _raise_interrupt) if main_thread else None  # kill = Ctrl-C
     try:
-        return _run_sweep(spec, progress, t_start, place, only)
+        return _run_sweep(spec, progress, t_start, place, only, fresh)
     finally:
         if main_thread:
             signal.signal(signal.SIGTERM, old_handler)
@@ -442,7 +445,8 @@ def ensure_random_baseline(spec: SweepSpec, task: str, progress: Progress) -> No
                  f"{len(spec.seeds)} seeds, {time.perf_counter() - t0:.1f} s with compile)")
 
 
-def _run_sweep(spec: SweepSpec, progress: Progress, t_start: float, place: Placement, only=None) -> int:
+def _run_sweep(spec: SweepSpec, progress: Progress, t_start: float, place: Placement, only=None,
+               fresh: bool = False) -> int:
     limit = os.environ.get(STOP_ENV)
     stop = {"chunks": 0, "limit": int(limit.split(":")[0]) if limit else None,
             "kill": bool(limit) and limit.endswith(":kill")}
@@ -483,15 +487,18 @@ def _run_sweep(spec: SweepSpec, progress: Progress, t_start: float, place: Place
     except TimeoutError as e:
         print(f"error: {e}; rerun the same command on process 0 once the other hosts are done", file=sys.stderr)
         return 1
-    finish(spec, progress, t_start)
+    finish(spec, progress, t_start, fresh)
     return 0
 
 
-def finish(spec: SweepSpec, progress: Progress, t_start: float) -> None:
-    """Every piece is finished: metrics.npz, results.json, the report and its summary on the console."""
+def finish(spec: SweepSpec, progress: Progress, t_start: float, fresh: bool = False) -> None:
+    """Every piece is finished: metrics.npz, results.json, the report and its summary on the console.
+    results.json's "wall": this invocation's seconds up to the report, and whether it ran every piece
+    itself (`fresh`: its run directory was new), i.e. whether they are the whole sweep's wall time."""
     from experiments import report, rundir
 
-    rundir.assemble(spec.out, fallback_device=str(jax.devices()[0].device_kind))
+    wall = {"wall_s": round(time.perf_counter() - t_start, 1), "one_invocation": bool(fresh)}
+    rundir.assemble(spec.out, fallback_device=str(jax.devices()[0].device_kind), wall=wall)
     paths = report.write_report(spec.out)
     progress.say(f"total wall time {time.perf_counter() - t_start:.1f} s")
     progress.say(report.console_summary(spec.out))

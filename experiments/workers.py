@@ -198,7 +198,7 @@ def run(spec: SweepSpec, count: int, environ=os.environ) -> int:
     Returns 0, 130 (interrupted), 2 (a worker refused its input or checkpoint) or 1 (a worker failed)."""
     progress = runner.Progress(spec.progress)
     t_start = time.perf_counter()
-    runner.prepare_run_dir(spec)
+    fresh = runner.prepare_run_dir(spec)
     todo = []
     for task, group in pieces(spec):
         if os.path.exists(os.path.join(spec.out, "parts", f"{task}__{group}.npz")):
@@ -229,7 +229,7 @@ def run(spec: SweepSpec, count: int, environ=os.environ) -> int:
         return 2 if any(rc == 2 for _, rc in failed) else 1
     for task in spec.tasks:  # normally written by the task's first piece
         runner.ensure_random_baseline(spec, task, progress)
-    runner.finish(spec, progress, t_start)
+    runner.finish(spec, progress, t_start, fresh)
     return 0
 
 

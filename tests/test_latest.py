@@ -182,6 +182,31 @@ def test_default_shape_ratio_is_its_own_key():
     assert "default_shape_ratio" in latest.collect(docs[:1])["missing"]
 
 
+def _t34_run(path, one_invocation=True, envs=None, device=H100, tasks=latest.SEVEN):
+    os.makedirs(path)
+    static = {} if envs is None else {"num_envs": envs}
+    _write(path, "config.json", {"preset": "table3.4", "tasks": list(tasks), "command": "python -m experiments.sweep preset=table3.4",
+                                 "groups": [{"name": "mmpo", "algo": "mmpo", "static": static}]})
+    _write(path, "results.json", {"device": device, "wall": {"wall_s": 555.5, "one_invocation": one_invocation}})
+    return str(path)
+
+
+def test_one_command_wall_from_an_uninterrupted_table3_4_run(tmp_path):
+    """t34_run=: the wall of one invocation that ran all of Table 3.4 at 16 envs on the summary's
+    card; a resumed run, another width, card or task list is refused with the reason."""
+    one = latest.one_command_from_run(_t34_run(tmp_path / "ok"), H100)
+    assert one["table3_4_one_command_wall_s"] == 555.5 and one["source"].endswith("ok")
+    for name, kw, why in (("resumed", {"one_invocation": False}, "resumed or finished by a later invocation"),
+                          ("wide", {"envs": 64}, "num_envs [64], not 16"),
+                          ("h200", {"device": "NVIDIA H200"}, "device 'NVIDIA H200'"),
+                          ("three", {"tasks": ("hopper", "reacher", "swimmer")}, "not the seven")):
+        with pytest.raises(SystemExit, match=re.escape(why)):
+            latest.one_command_from_run(_t34_run(tmp_path / name, **kw), H100)
+    os.remove(tmp_path / "ok" / "results.json")  # an unfinished sweep
+    with pytest.raises(SystemExit, match="results.json is missing"):
+        latest.one_command_from_run(str(tmp_path / "ok"), H100)
+
+
 def test_markdown_keeps_a_ratio_just_under_the_bar_and_names_table3_4_source():
     """0.848 must not print as 0.85; Table 3.4's line names the log it came from."""
     out = {"device": "NVIDIA H100 80GB HBM3", "jax_version": "0.11.2", "date": "2026-12-21", "raw": {},

@@ -141,6 +141,8 @@ def test_tiny_sweep_files_report_resume_and_nan(tmp_path, monkeypatch, capsys):
     m = load_npz(os.path.join(full, "metrics.npz"))
     assert m["point_mass/fppo/episode_return"].shape == (2, 2, 4)
     res = json.load(open(os.path.join(full, "results.json")))
+    assert res["wall"]["one_invocation"] is True and res["wall"]["wall_s"] > 0  # one uninterrupted command
+    assert res["device"] == "cpu"
     (g,) = res["groups"]
     nan = np.array(g["nan"])
     assert not nan[0].any(), "the sane point must stay finite"
@@ -171,7 +173,9 @@ def test_tiny_sweep_files_report_resume_and_nan(tmp_path, monkeypatch, capsys):
     assert sorted(m) == sorted(m2)
     for k in m:
         np.testing.assert_array_equal(m[k], m2[k], err_msg=k)
-    r2 = json.load(open(os.path.join(part, "results.json")))["groups"][0]
+    res2 = json.load(open(os.path.join(part, "results.json")))
+    assert res2["wall"]["one_invocation"] is False  # the finishing call resumed: not the sweep's wall time
+    r2 = res2["groups"][0]
     assert r2["sampled"] == g["sampled"] and r2["mean_action"] == g["mean_action"]
     # the resumed run's timing covers the whole run (both calls), as the uninterrupted one's does
     assert r2["timing"]["env_steps"] == g["timing"]["env_steps"] > 0

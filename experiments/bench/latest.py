@@ -2,7 +2,7 @@
 `latest-<card>-<date>.json` and its markdown table `.md`.
 
     python -m experiments.bench.latest FOLDER_OR_FILE... [out=benchmarks] [device="NVIDIA H100 80GB HBM3"]
-        [t34_log=LOG] [summary=yes|no]
+        [t34_log=LOG] [t34_run=RUN_DIR] [summary=yes|no]
 
 Reads every `experiments.bench` results file under the given folders (`<card>-throughput.json` of
 the train / brax_ppo / table3_4 modes, `<card>-<date>.json` of the raw mode) and keeps, per task and
@@ -17,13 +17,14 @@ section, the newest error-free entry measured at the library's defaults:
     table3_4_wall_s (+ table3_4: the bench's total row, measured or labelled a projection)
     default_shape_ratio (+ default_shape): train over raw for MMPO at the shape of the mission's command,
         6 runs x 16 envs on inverted_pendulum (`experiments.bench train runs=6 num_envs=16`)
-    table3_4_one_command_wall_s: the plain `python -m experiments.sweep preset=table3.4` (no bench
-        mode measures it; missing until one does)
+    table3_4_one_command_wall_s: the plain `python -m experiments.sweep preset=table3.4` at 16 envs,
+        compile included, from t34_run= (+ table3_4_one_command)
     missing: the keys no source provided (never filled in by hand)
 
 t34_log: an `experiments.bench table3_4` log whose results file is not among the sources; Table
 3.4's wall is then read from its printed lines (`table3_4_from_log`) unless a source has a measured
-`_total`. summary=no writes only the dated copy and its table, leaving latest.json (another card's)
+`_total`. t34_run: the run directory of that plain command, finished by one invocation that
+started it (results.json's "wall"; `one_command_from_run`). summary=no writes only the dated copy and its table, leaving latest.json (another card's)
 as it is. Files from different cards are never mixed: several cards among the sources is an error
 unless `device=` picks one. Writes are atomic.
 """
@@ -261,6 +262,9 @@ def markdown(out):
         f"{out['table3_4_wall_s']:.0f} s ({'measured' if out.get('table3_4_wall_s_measured') else 'PROJECTED'})"
         if "table3_4_wall_s" in out else "not measured") + (f"; {t34.get('note')}" if t34 and t34.get("note") else "")
         + (f"; from {t34['source']}" if t34 and t34.get("source") else "")]
+    one = out.get("table3_4_one_command")
+    lines += ["", "`python -m experiments.sweep preset=table3.4` (16 envs, compile included): " + (
+        f"{one['table3_4_one_command_wall_s']:.0f} s; from {one['source']}" if one else "not measured")]
     d = out.get("default_shape")
     lines += ["", "MMPO at the mission's shape (6 runs x 16 envs, inverted_pendulum): " + (
         f"train {d['train_sps']:,.0f} / raw {d['raw_sps']:,.0f} steps/s = {d['ratio']:.3f}" if d else "not measured")]
@@ -281,6 +285,32 @@ def write(out, folder, summary=True):
     return paths
 
 
+def one_command_from_run(run_dir, card):
+    """table3_4_one_command from the run directory of `python -m experiments.sweep preset=table3.4`:
+    its results.json's wall time, when one invocation ran the whole sweep, on `card`, at 16 envs per
+    run on the seven tasks; SystemExit saying which condition fails otherwise."""
+    try:
+        with open(os.path.join(run_dir, "config.json")) as f:
+            cfg = json.load(f)
+        with open(os.path.join(run_dir, "results.json")) as f:
+            res = json.load(f)
+    except FileNotFoundError as e:
+        raise SystemExit(f"t34_run={run_dir}: {e.filename} is missing (a finished sweep's run directory?)")
+    envs = {g.get("static", {}).get("num_envs", 16) for g in cfg.get("groups", [])}
+    wall = res.get("wall") or {}
+    why = [w for w, bad in ((f"preset {cfg.get('preset')!r}, not 'table3.4'", cfg.get("preset") != "table3.4"),
+                            (f"tasks {cfg.get('tasks')}, not the seven", set(cfg.get("tasks", [])) != set(SEVEN)),
+                            (f"num_envs {sorted(envs)}, not 16", envs != {16}),
+                            (f"device {res.get('device')!r}, not {card!r}", res.get("device") != card),
+                            ("resumed or finished by a later invocation (wall.one_invocation is not true)",
+                             not wall.get("one_invocation")))
+           if bad]
+    if why:
+        raise SystemExit(f"t34_run={run_dir} is not one uninterrupted Table 3.4 command: " + "; ".join(why))
+    return {"table3_4_one_command_wall_s": float(wall["wall_s"]), "command": cfg.get("command", ""),
+            "source": run_dir}
+
+
 def _read_log(path):
     """The text of one `t34_log=` file; SystemExit naming it when it is not there."""
     if not os.path.isfile(path):
@@ -292,9 +322,9 @@ def _read_log(path):
 def main(argv=None):
     args = list(sys.argv[1:] if argv is None else argv)
     opts = dict(a.split("=", 1) for a in args if "=" in a and not os.path.exists(a))
-    bad = sorted(set(opts) - {"out", "device", "t34_log", "summary"})
+    bad = sorted(set(opts) - {"out", "device", "t34_log", "t34_run", "summary"})
     if bad:
-        raise SystemExit(f"unknown option(s) {', '.join(bad)}; valid: out=, device=, t34_log=, summary=")
+        raise SystemExit(f"unknown option(s) {', '.join(bad)}; valid: out=, device=, t34_log=, t34_run=, summary=")
     if opts.get("summary", "yes") not in ("yes", "no"):
         raise SystemExit(f"summary={opts['summary']!r} is not one of: yes, no")
     sources = [a for a in args if a.split("=", 1)[0] not in opts]
@@ -305,6 +335,10 @@ def main(argv=None):
         out["table3_4"] = dict(table3_4_from_log(_read_log(opts["t34_log"])), source=opts["t34_log"])
         out["table3_4_wall_s"] = out["table3_4"]["table3_4_wall_s"]
         out["table3_4_wall_s_measured"] = True
+        out["missing"] = missing_keys(out)
+    if "t34_run" in opts:
+        out["table3_4_one_command"] = one_command_from_run(opts["t34_run"], out["device"])
+        out["table3_4_one_command_wall_s"] = out["table3_4_one_command"]["table3_4_one_command_wall_s"]
         out["missing"] = missing_keys(out)
     paths = write(out, opts.get("out", "benchmarks"), summary=opts.get("summary", "yes") == "yes")
     print(markdown(out))
