@@ -5,7 +5,8 @@ from run directories by a fixed rule.
     python -m experiments.ablation RUN_DIR [RUN_DIR ...] --factor integrator --out DIR
 
 The first decides every factor in turn; `--factor F` compares F's two levels alone, every other factor
-at the library's current default (arms added to a decided grid). An earlier ablation.json may stand
+at the library's current default (arms added to a decided grid). `--factor num_envs` compares
+the library's envs per run with the one other width among the runs. An earlier ablation.json may stand
 among the run directories: its arms (per-seed scores, KL statistics) pool with the new directories'
 arms, so more seeds can join an analysis whose run directories are gone. Directories committed without their
 curves (metrics.npz) give scores without KL statistics; an arm split over several directories (seed
@@ -42,7 +43,9 @@ FACTORS = ("lr_decay", "kl_direction", "data", "mean_output", "integrator")
 LEVEL_NAMES = {"lr_decay": {0.0: "constant", 1.0: "linear"}, "kl_direction": {0.0: "new_old", 1.0: "old_new"}}
 MARGIN, LEVEL, RESAMPLES = 0.1, 0.9, 4000
 ALTERNATIVES = {"lr_decay": (0.0, 1.0), "kl_direction": (0.0, 1.0), "data": ("vecnormalize", "ppo1"),
-                "mean_output": ("linear", "tanh"), "integrator": ("euler", "rk4")}
+                "mean_output": ("linear", "tanh"), "integrator": ("euler", "rk4"), "num_envs": ()}
+# num_envs (`--factor num_envs` only): the library's width against the one other width among the arms;
+# the other comparisons pool over widths, as the runs of one analysis share one.
 RULE = ("Per task x configuration (a cell): d = mean(b) - mean(a) over all seeds of each level, divided by the "
         "task's span (best arm's mean - uniform-random return); the other factors held as stated, "
         "seeds pooled over the factors not held. The alternative b replaces the default a when the 90% "
@@ -141,11 +144,12 @@ KL_STATS = ("kl_within_1.5eps", "kl_last10", "ramp_active_last10")
 
 
 def _pooled(all_arms: list[dict[str, Any]]) -> list[dict[str, Any]]:
-    """Arms of the same task, configuration and factor levels (from several run directories) as one:
+    """Arms of the same task, configuration, factor levels and width (from several run directories) as one:
     scores concatenated, seeds summed, KL statistics seed-weighted where every part has them."""
     groups: dict[tuple, list[dict[str, Any]]] = {}
     for x in all_arms:
-        groups.setdefault((x["task"], x["algo"], x["base"], *(x[f] for f in FACTORS)), []).append(x)
+        key = (x["task"], x["algo"], x["base"], *(x[f] for f in FACTORS), x.get("num_envs"))
+        groups.setdefault(key, []).append(x)
     out = []
     for parts in groups.values():
         x = {**parts[0], "scores": np.concatenate([p["scores"] for p in parts]),
@@ -191,7 +195,7 @@ def _earlier(path: str) -> dict[str, Any]:
     if "arms" not in prior:
         raise ValueError(f"{path} is not an ablation.json of experiments.ablation (no 'arms')")
     # arms written before a factor existed ran at its first level (Euler before `integrator`)
-    first = {f: levels[0] for f, levels in ALTERNATIVES.items()}
+    first = {f: levels[0] for f, levels in ALTERNATIVES.items() if levels}
     return {"arms": [{**first, "num_envs": None, **x, "scores": np.asarray(x["scores"], float)}
                      for x in prior["arms"]],
             "random": prior["random"], "device": prior["device"], "dirs": list(prior.get("dirs", [path])),
@@ -244,13 +248,21 @@ def analyse_factor(run_dirs: list[str], factor: str) -> dict[str, Any]:
         raise ValueError(f"--factor {factor!r}: valid choices: {', '.join(ALTERNATIVES)}")
     all_arms, data = _load(run_dirs)
     d = library_defaults()
-    a = d[factor]
-    b = next(level for level in ALTERNATIVES[factor] if level != a)
+    if factor == "num_envs":
+        a = config.default_static("mmpo").num_envs
+        others = sorted({x["num_envs"] for x in all_arms if x.get("num_envs") not in (None, a)})
+        if len(others) != 1:
+            raise ValueError(f"--factor num_envs compares the default {a} with one other width; the run "
+                             f"directories hold {others or 'none'} besides it")
+        b = others[0]
+    else:
+        a = d[factor]
+        b = next(level for level in ALTERNATIVES[factor] if level != a)
     r = compare([x for x in all_arms if x["algo"] == "mmpo"], data["random"], factor, a, b,
                 {k: v for k, v in d.items() if k != factor})
     return {"device": data["device"], "dirs": data["dirs"], "commands": data["commands"], "factor": factor,
             "comparisons": [r],
-            "defaults": {**d, factor: r["choice"]}, "library_defaults": d, "random": data["random"],
+            "defaults": {**d, factor: r["choice"]}, "library_defaults": {**d, factor: a}, "random": data["random"],
             "arms": [{k: (v.tolist() if isinstance(v, np.ndarray) else v) for k, v in x.items()} for x in all_arms]}
 
 

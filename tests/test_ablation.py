@@ -135,3 +135,30 @@ def test_an_earlier_ablation_json_pools_with_new_run_directories(tmp_path, monke
     (tmp_path / "bad.json").write_text("{}")
     with pytest.raises(ValueError, match="not an ablation.json"):
         ablation.analyse_factor([str(tmp_path / "bad.json")], "integrator")
+
+
+def test_num_envs_against_the_one_other_width(tmp_path, monkeypatch):
+    """`--factor num_envs`: the library's 16 envs against the one other width in the runs, every other
+    factor at its default; the thesis tables keep the widths apart; two other widths are refused."""
+    import json
+
+    from mmpo_jax import config
+
+    assert config.default_static("mmpo").num_envs == 16
+    rng = np.random.default_rng(6)
+    arms = [{**arm(t, {"lr_decay": 1.0}, rng.normal(m, 2, 12)), "seeds": 12, "num_envs": n}
+            for t in "ab" for n, m in ((16, 150), (64, 100))]
+    (tmp_path / "r").mkdir()
+    (tmp_path / "r" / "config.json").write_text(json.dumps({"command": "cmd"}))
+    monkeypatch.setattr(ablation, "_dir_arms", lambda d: (arms, RANDOM, "cpu"))
+    result = ablation.analyse_factor([str(tmp_path / "r")], "num_envs")
+    r = result["comparisons"][0]
+    assert (r["a"], r["b"], r["choice"]) == (16, 64, 16) and len(r["cells"]) == 2
+    assert all(c["verdict"] == "worse" for c in r["cells"])  # 64 envs score 50 below on a span of 150
+    text = ablation.factor_readme(result)
+    assert "# `num_envs`: 64 against 16" in text and "Environments per run: 16, 64." in text
+    rows16 = text.split("num_envs=16:")[1].split("num_envs=64:")[0]
+    assert "(12) |" in rows16 and "(24)" not in rows16  # not pooled with the 64-env arms
+    arms.append({**arm("a", {"lr_decay": 1.0}, [0.0] * 3), "seeds": 3, "num_envs": 4})
+    with pytest.raises(ValueError, match=r"one other width; the run directories hold \[4, 64\]"):
+        ablation.analyse_factor([str(tmp_path / "r")], "num_envs")
