@@ -37,7 +37,7 @@ from typing import Any
 import numpy as np
 
 from experiments import files, presets, report
-from mmpo_jax import config
+from mmpo_jax import config, envs
 
 FACTORS = ("lr_decay", "kl_direction", "data", "mean_output", "integrator")
 LEVEL_NAMES = {"lr_decay": {0.0: "constant", 1.0: "linear"}, "kl_direction": {0.0: "new_old", 1.0: "old_new"}}
@@ -235,10 +235,11 @@ def _load(run_dirs: list[str]) -> tuple[list[dict[str, Any]], dict[str, Any]]:
 
 
 def library_defaults() -> dict[str, Any]:
-    """MMPO's current level of each factor (mmpo_jax.config's defaults)."""
+    """MMPO's current level of each factor (mmpo_jax.config's defaults). The integrator: the one of
+    every task not in envs.DEFAULT_INTEGRATOR (its per-task RK4 choices came from this comparison)."""
     hp, st = config.default_hparams("mmpo"), config.default_static("mmpo")
     return {"lr_decay": float(hp.lr_decay), "kl_direction": float(hp.kl_direction), "data": st.data,
-            "mean_output": st.mean_output, "integrator": st.integrator}
+            "mean_output": st.mean_output, "integrator": envs.BASE_INTEGRATOR}
 
 
 def analyse_factor(run_dirs: list[str], factor: str) -> dict[str, Any]:

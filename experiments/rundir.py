@@ -44,7 +44,8 @@ def _group_result(task: str, g: dict, seeds: list, part: dict) -> dict[str, Any]
     first = np.where(nan, np.argmax(part["m/nan"] > 0, axis=2) + 1, -1)
     compile_s, run_s, steps, eval_s = part["timing"].tolist()
     devices, hosts = part["devices"].tolist() if "devices" in part else (1, 1)
-    return {"task": task, "group": g["name"], "algo": g["algo"], "labels": g["labels"],
+    resolved = {"static_resolved": json.loads(str(part["static"]))} if "static" in part else {}
+    return {**resolved, "task": task, "group": g["name"], "algo": g["algo"], "labels": g["labels"],
             "points": g["points"], "seeds": seeds,
             "sampled": part["eval/sampled_return"], "mean_action": part["eval/mean_action_return"],
             "nan": nan | ev_bad, "nan_iteration": first,
@@ -155,12 +156,21 @@ def load_run(run_dir: str, curves: bool = True, partial: bool = False) -> dict[s
 _SEED_AXIS_FIELDS = ("sampled", "mean_action", "nan", "nan_iteration")  # [C, S] arrays
 
 
+ABSENT_MEANT = {"integrator": "euler"}
+"""What a static key left out of a run directory's config meant in directories whose results do not
+record the resolved configuration (`static_resolved`, written since per-task defaults exist): every
+task integrated with Euler then."""
+
+
 def effective_static(g: dict[str, Any]) -> dict[str, Any]:
-    """The group's whole static configuration, defaults filled in, so that `num_envs=16` written out and
-    left at its default compare equal; the recorded dict itself where it does not validate (a run
-    directory from another version of the library)."""
+    """The group's whole static configuration on its task: the resolved one its part recorded, else
+    the recorded keys with the defaults filled in (ABSENT_MEANT first), so that `num_envs=16` written
+    out and left at its default compare equal; the recorded dict itself where it does not validate (a
+    run directory from another version of the library)."""
+    if g.get("static_resolved"):
+        return dict(g["static_resolved"])
     try:
-        return config.default_static(g["algo"], g["task"], **g.get("static", {})).to_dict()
+        return config.default_static(g["algo"], g["task"], **{**ABSENT_MEANT, **g.get("static", {})}).to_dict()
     except (config.ConfigError, TypeError):
         return dict(g.get("static", {}))
 

@@ -210,8 +210,9 @@ def merge_host_parts(parts: list[dict[str, np.ndarray]], C: int, S: int) -> dict
     t = np.stack([p["timing"] for p in parts])
     flat["timing"] = np.array([t[:, 0].max(), t[:, 1].max(), t[:, 2].sum(), t[:, 3].max()], np.float64)
     flat["devices"] = np.array([sum(int(p["devices"][0]) for p in parts), len(parts)], np.int64)
-    if "device_kind" in parts[0]:
-        flat["device_kind"] = parts[0]["device_kind"]
+    for k in ("device_kind", "static"):  # the same on every host
+        if k in parts[0]:
+            flat[k] = parts[0][k]
     return fold_part(flat, C, S)
 
 
@@ -318,6 +319,7 @@ def run_job(spec: SweepSpec, task: str, group, runs: range, ck_dir: str, progres
     part["timing"] = np.array([t.compile_s, t.run_s, t.run_iters * static.steps_per_iter * r, out.eval_s], np.float64)
     part["devices"] = np.array([D, 1], np.int64)
     part["device_kind"] = np.array(str(devices[0].device_kind))
+    part["static"] = np.array(json.dumps(files.jsonable(static.to_dict())))  # resolved, the task's defaults in
     part["runs"] = np.asarray(runs, np.int64)
     sps = t.run_iters * static.steps_per_iter * r / t.run_s if t.run_s > 0 else float("nan")
     progress.say(f"[{tag}] done: {static.num_iterations} iterations, compile {t.compile_s:.1f} s, run {t.run_s:.1f} s "

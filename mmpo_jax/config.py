@@ -91,8 +91,10 @@ class StaticConfig:
         None: the library's, envs.DEFAULT_SOLVER_ITERATIONS where the task has one, else brax's).
         Not allowed for the toy task, which has no solver.
       integrator: MuJoCo's time integrator (`envs.make`'s `integrator`): "euler" (brax's models of the
-        seven tasks) or "rk4" (what gym's -v2 XMLs of every task but HalfCheetah set).
-        Only "euler" for the toy task.
+        seven tasks) or "rk4" (what gym's -v2 XMLs of every task but HalfCheetah set). The field's
+        own default is "euler"; `default_static` (what sweeps use) takes the task's,
+        envs.DEFAULT_INTEGRATOR (RK4 on InvertedPendulum and InvertedDoublePendulum). Only "euler"
+        for the toy task.
     """
 
     algo: str = "mmpo"
@@ -241,12 +243,14 @@ def _check_algo(algo: str) -> None:
 
 
 def default_static(algo: str = "mmpo", task: str = "inverted_pendulum", **overrides: Any) -> StaticConfig:
-    """The algorithm's default `StaticConfig` for `task`, with `overrides` applied and validated."""
+    """The algorithm's default `StaticConfig` for `task`, with `overrides` applied and validated. The
+    task's own defaults fill what `overrides` leaves out: its integrator (envs.DEFAULT_INTEGRATOR)."""
     _check_algo(algo)
     unknown = sorted(set(overrides) - set(STATIC_NAMES))
     if unknown:
         raise ConfigError(f"unknown static key(s) {unknown}; valid: {', '.join(STATIC_NAMES)}")
-    cfg = StaticConfig(algo=algo, task=task, **{**_STATIC_DEFAULTS[algo], **overrides})
+    per_task = {"integrator": envs.resolve_integrator(task)}
+    cfg = StaticConfig(algo=algo, task=task, **{**_STATIC_DEFAULTS[algo], **per_task, **overrides})
     validate_static(cfg)
     return cfg
 

@@ -386,7 +386,25 @@ where it takes 2-5 iterations; the caps remove that wait. The evidence:
 
 CHOLESKY_CHOICES = ("jax", "unrolled")
 INTEGRATORS = ("euler", "rk4")
-"""`make(name, integrator=...)`: MuJoCo's semi-implicit Euler (brax's models; the default) or RK4."""
+"""`make(name, integrator=...)`: MuJoCo's semi-implicit Euler (brax's models) or RK4."""
+
+BASE_INTEGRATOR = "euler"
+DEFAULT_INTEGRATOR = {"inverted_pendulum": "rk4", "inverted_double_pendulum": "rk4"}
+"""`make`'s per-task integrator when the argument is None; BASE_INTEGRATOR on the tasks not listed.
+
+RK4 (what gym's -v2 XMLs set on these tasks) where MMPO's returns chose it by the ablation's rule
+(`results/ablation/cpu-16env-integrator/`: InvertedPendulum and InvertedDoublePendulum, 24 seeds per
+arm); brax's Euler on the others until they are measured (HalfCheetah's -v2 XML uses Euler too)."""
+
+
+def resolve_integrator(name: str, integrator: str | None = None) -> str:
+    """The integrator `make(name, integrator=...)` uses: the argument, else DEFAULT_INTEGRATOR's entry
+    for the task, else BASE_INTEGRATOR. Raises ValueError naming a bad value and INTEGRATORS."""
+    if integrator is None:
+        return DEFAULT_INTEGRATOR.get(name, BASE_INTEGRATOR)
+    if integrator not in INTEGRATORS:
+        raise ValueError(f"unknown integrator={integrator!r}; valid choices: {', '.join(INTEGRATORS)}")
+    return integrator
 
 DEFAULT_CHOLESKY = {name: "unrolled" for name in NAMES} | {"halfcheetah": "jax", "point_mass": "jax"}
 """`make`'s per-task `cholesky` when the argument is None.
@@ -422,7 +440,7 @@ def make(
     solver_iterations: int | str | None = "default",
     ls_iterations: int | None = DEFAULT_LS_ITERATIONS,
     cholesky: str | None = None,
-    integrator: str = "euler",
+    integrator: str | None = None,
     **options,
 ) -> Env:
     """Build a task by name (NAMES or TOY_NAMES).
@@ -438,8 +456,8 @@ def make(
       (`resolve_cholesky`).
     integrator: MuJoCo's time integrator, one of INTEGRATORS: "euler" (the semi-implicit Euler of
       brax's models, all seven tasks) or "rk4" (fourth-order Runge-Kutta, as gym's -v2 XMLs of every
-      task but HalfCheetah set it). About four dynamics evaluations per
-      physics step instead of one. Only "euler" for the toy.
+      task but HalfCheetah set it; about four dynamics evaluations per physics step instead of one);
+      None: DEFAULT_INTEGRATOR's per-task choice (`resolve_integrator`). Only "euler" for the toy.
     options: passed to the brax environment's constructor (e.g. reset_noise_scale) or to
       `PointMass` (speed, action_cost, terminate_distance).
     """
@@ -449,8 +467,8 @@ def make(
     if length < 1:
         raise ValueError(f"episode_length must be >= 1, got {length}")
     cholesky = resolve_cholesky(name, cholesky)
-    if integrator not in INTEGRATORS:
-        raise ValueError(f"unknown integrator={integrator!r}; valid choices: {', '.join(INTEGRATORS)}")
+    explicit_integrator = integrator is not None
+    integrator = resolve_integrator(name, integrator)
     if solver_iterations == "default":
         solver_iterations = DEFAULT_SOLVER_ITERATIONS.get(name)
     elif solver_iterations is not None and (isinstance(solver_iterations, str) or solver_iterations < 1
@@ -459,7 +477,7 @@ def make(
                          "(brax's value) or an integer >= 1")
     if name == "point_mass":
         if solver_iterations is not None or ls_iterations not in (None, DEFAULT_LS_ITERATIONS) \
-                or integrator != "euler":
+                or (explicit_integrator and integrator != "euler"):
             raise ValueError("point_mass has no physics solver options (solver_iterations, ls_iterations, "
                              "integrator)")
         return PointMass(episode_length=length, **options)

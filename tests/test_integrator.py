@@ -1,5 +1,6 @@
 """The `integrator` option (envs.make / StaticConfig / sweep key): MuJoCo's semi-implicit Euler of
-brax's models, or RK4 as gym's -v2 XMLs of Hopper and Walker2d set it."""
+brax's models, or RK4 as gym's -v2 XMLs set it; RK4 by default on InvertedPendulum and
+InvertedDoublePendulum (envs.DEFAULT_INTEGRATOR), Euler elsewhere."""
 
 import warnings
 
@@ -20,6 +21,28 @@ def test_bad_integrators_are_refused_before_any_model_is_built():
         config.validate_static(config.StaticConfig(integrator="midpoint"))
 
 
+def test_per_task_defaults_and_what_run_directories_mean():
+    """RK4 on IP and IDP, Euler elsewhere, in envs.make's resolution and in default_static (what sweeps
+    build); a key given wins; a run directory that records its resolved static configuration reads as
+    it ran, one that does not (written before per-task defaults) reads as Euler."""
+    from experiments import rundir
+
+    assert envs.DEFAULT_INTEGRATOR == {"inverted_pendulum": "rk4", "inverted_double_pendulum": "rk4"}
+    for task in envs.NAMES + envs.TOY_NAMES:
+        want = envs.DEFAULT_INTEGRATOR.get(task, "euler")
+        assert envs.resolve_integrator(task) == want == config.default_static("mmpo", task).integrator, task
+        assert config.default_static("trpo", task, integrator="euler").integrator == "euler"
+    assert config.default_static("mmpo", "hopper", integrator="rk4").integrator == "rk4"
+    assert config.StaticConfig(task="inverted_pendulum").integrator == "euler"  # the field's own default
+    spec = sweep.parse(["env=inverted_pendulum,hopper", "out=x"])
+    assert "integrator" not in spec.groups[0].static  # resolved per task, not recorded as given
+    assert [spec.static_config(spec.groups[0], t).integrator for t in spec.tasks] == ["rk4", "euler"]
+    old = {"algo": "mmpo", "task": "inverted_pendulum", "static": {"total_steps": 1000000}}
+    assert rundir.effective_static(old)["integrator"] == "euler"
+    new = dict(old, static_resolved=config.default_static("mmpo", "inverted_pendulum").to_dict())
+    assert rundir.effective_static(new)["integrator"] == "rk4"
+
+
 def test_sweep_key_and_checkpoint_identity():
     spec = sweep.parse(["env=hopper", "integrator=rk4", "out=x"])
     assert spec.groups[0].static["integrator"] == "rk4"
@@ -36,8 +59,8 @@ def test_rk4_changes_the_integrator_and_nothing_else():
 
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
-        euler = envs.make("inverted_pendulum")
-        rk4 = envs.make("inverted_pendulum", integrator="rk4")
+        euler = envs.make("inverted_pendulum", integrator="euler")
+        rk4 = envs.make("inverted_pendulum")  # the task's default
         trained = envs.for_static(config.StaticConfig(task="inverted_pendulum", integrator="rk4"))
     assert euler.sys.opt.integrator == mjx.IntegratorType.EULER
     assert rk4.sys.opt.integrator == trained.sys.opt.integrator == mjx.IntegratorType.RK4

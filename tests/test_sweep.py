@@ -144,6 +144,8 @@ def test_tiny_sweep_files_report_resume_and_nan(tmp_path, monkeypatch, capsys):
     assert res["wall"]["one_invocation"] is True and res["wall"]["wall_s"] > 0  # one uninterrupted command
     assert res["device"] == "cpu"
     (g,) = res["groups"]
+    assert g["static_resolved"]["task"] == "point_mass" and g["static_resolved"]["integrator"] == "euler"
+    assert g["static_resolved"]["total_steps"] == 512  # the piece's whole static configuration, as it ran
     nan = np.array(g["nan"])
     assert not nan[0].any(), "the sane point must stay finite"
     assert nan[1].all(), "alpha=5, lr=0.99 should diverge on the toy task"

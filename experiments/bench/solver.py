@@ -178,7 +178,7 @@ def run_cholesky(flags, rec):
 def run_integrator(flags, rec):
     """envs.make's integrators (Euler, brax's models, the baseline; RK4, what gym's -v2
     XMLs of every task but HalfCheetah set), and Euler under a `perturb`-sized change of the actions as the yardstick."""
-    _compare_choices(flags, rec, "integrator", envs.INTEGRATORS, lambda task: envs.INTEGRATORS[0])
+    _compare_choices(flags, rec, "integrator", envs.INTEGRATORS, envs.resolve_integrator)
 
 
 def choices_table(rows, key):
