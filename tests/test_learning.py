@@ -88,9 +88,10 @@ def test_mmpo_ent_lowers_entropy_at_least_at_rate_beta():
 
 @pytest.mark.slow
 def test_mmpo_learns_inverted_pendulum_with_one_env_and_keeps_kl_bound():
-    """25 iterations of 1024 steps of ONE MJX environment (a rollout of 1024 steps per iteration)."""
+    """25 iterations of 1024 steps of ONE MJX environment (a rollout of 1024 steps per iteration).
+    Euler, not the task's RK4 default: the learner is under test, and Euler's program is cheaper."""
     static = config.default_static("mmpo", "inverted_pendulum", num_envs=1, steps_per_iter=1024, minibatch_size=64,
-                                   epochs=5, total_steps=25 * 1024, value_minibatch=64)
+                                   epochs=5, total_steps=25 * 1024, value_minibatch=64, integrator="euler")
     hp = config.default_hparams("mmpo", eps=0.015)
     state, m = jax.jit(make_train(static))(hp.as_arrays(), jax.random.PRNGKey(0))
     assert float(m["nan"][-1]) == 0.0
