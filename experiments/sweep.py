@@ -24,7 +24,7 @@ import os
 import sys
 from typing import Any
 
-from mmpo_jax import config, xla_flags
+from mmpo_jax import config, envs, xla_flags
 from mmpo_jax.config import ALGO_HPARAMS, ALGOS, HPARAM_NAMES, ConfigError
 
 from experiments import presets as presets_lib
@@ -344,6 +344,9 @@ def describe(spec: SweepSpec) -> str:
         lines.append(f"  group {g.name}: {presets_lib.ALGO_DISPLAY[g.algo]}, {st.total_steps} steps "
                      f"({st.num_iterations} iterations of T={st.steps_per_iter}, N={st.num_envs} envs, "
                      f"M={st.epochs} epochs, K={st.minibatch_size})")
+        if "integrator" not in g.static and set(spec.tasks) - set(envs.TOY_NAMES):  # the tasks' own defaults
+            by = {t: config.default_static(g.algo, t, **g.static).integrator for t in spec.tasks}
+            lines.append("    integrator: " + ", ".join(f"{t} {i}" for t, i in by.items()))
         for lab, p in zip(g.labels, g.points):
             hp = ", ".join(f"{k}={presets_lib.fmt_value(p[k], k)}" for k in ALGO_HPARAMS[g.algo])
             lines.append(f"    - {lab}: {hp}")

@@ -37,6 +37,8 @@ def test_per_task_defaults_and_what_run_directories_mean():
     spec = sweep.parse(["env=inverted_pendulum,hopper", "out=x"])
     assert "integrator" not in spec.groups[0].static  # resolved per task, not recorded as given
     assert [spec.static_config(spec.groups[0], t).integrator for t in spec.tasks] == ["rk4", "euler"]
+    assert "    integrator: inverted_pendulum rk4, hopper euler" in sweep.describe(spec)  # said before it runs
+    assert "integrator" not in sweep.describe(sweep.parse(["env=point_mass", "out=x"]))
     old = {"algo": "mmpo", "task": "inverted_pendulum", "static": {"total_steps": 1000000}}
     assert rundir.effective_static(old)["integrator"] == "euler"
     new = dict(old, static_resolved=config.default_static("mmpo", "inverted_pendulum").to_dict())
