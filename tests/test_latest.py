@@ -170,16 +170,24 @@ def test_capped_tasks_count_only_rows_at_their_cap():
 def test_default_shape_ratio_is_its_own_key():
     """A train row at 6 runs x 16 envs of MMPO on inverted_pendulum gives default_shape_ratio and does
     not replace tasks.inverted_pendulum (measured at another shape); without one it is missing."""
-    ip = dict(algo="mmpo", runs=48, num_envs=4, opt={"iterations": 1})  # IP: the solver cap of one iteration
+    opt = {"iterations": 1, "integrator": "rk4"}  # IP's defaults: one solver iteration, RK4
+    ip = dict(algo="mmpo", runs=48, num_envs=4, opt=opt)
     docs = [("wide.json", _throughput_doc(H100, train={"inverted_pendulum": _train_row(1000.0, 870.0, "2026-12-21T01:00:00", **ip)})),
             ("default.json", _throughput_doc(H100, train={"inverted_pendulum": _train_row(
-                1000.0, 752.0, "2026-12-22T01:00:00", algo="mmpo", runs=6, num_envs=16, batch=96, opt={"iterations": 1})}))]
+                1000.0, 752.0, "2026-12-22T01:00:00", algo="mmpo", runs=6, num_envs=16, batch=96, opt=opt)}))]
     out = latest.collect(docs)
     assert out["default_shape_ratio"] == pytest.approx(0.752) and out["default_shape"]["source"] == "default.json"
     assert out["tasks"]["inverted_pendulum"]["source"] == "wide.json"
     assert "default_shape_ratio" not in out["missing"] and "table3_4_one_command_wall_s" in out["missing"]
     assert "(6 runs x 16 envs, inverted_pendulum): train 752 / raw 1,000 steps/s = 0.752" in latest.markdown(out)
     assert "default_shape_ratio" in latest.collect(docs[:1])["missing"]
+    # a row that records no integrator ran Euler: not IP's default any more, still Hopper's
+    euler = {"iterations": 1}
+    old = [("old.json", _throughput_doc(H100, train={"inverted_pendulum": _train_row(
+        1000.0, 752.0, "2026-12-22T01:00:00", algo="mmpo", runs=6, num_envs=16, batch=96, opt=euler)}))]
+    assert "default_shape_ratio" in latest.collect(old)["missing"]
+    hop = [("h.json", _throughput_doc(H100, train={"hopper": _train_row(1000.0, 900.0, "2026-12-22T01:00:00")}))]
+    assert "hopper" in latest.collect(hop)["tasks"]
 
 
 def _t34_run(path, one_invocation=True, envs=None, device=H100, tasks=latest.SEVEN):

@@ -62,13 +62,16 @@ def make_env(task, ls_iterations=envs.DEFAULT_LS_ITERATIONS, solver_iterations="
 
 
 def env_opt(env):
-    """The MJX solver options of an env (ours or brax's) and, for ours, its Cholesky choice; None for
-    the toy."""
+    """The MJX solver options of an env (ours or brax's: iterations, line search, disabled parts,
+    integrator) and, for ours, its Cholesky choice; None for the toy."""
     if not hasattr(env, "sys"):
         return None
     o = env.sys.opt
+    from mujoco import mjx
+
     out = {"iterations": int(o.iterations), "ls_iterations": int(o.ls_iterations),
-           "disableflags": int(o.disableflags)}
+           "disableflags": int(o.disableflags),
+           "integrator": "rk4" if int(o.integrator) == int(mjx.IntegratorType.RK4) else "euler"}
     if getattr(env, "cholesky", None):
         out["cholesky"] = env.cholesky
     return out

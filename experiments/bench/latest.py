@@ -86,14 +86,24 @@ def _newer(entry, old):
 
 
 def _default_solver(task, row) -> bool:
-    """The row's env had the library's current solver iterations: the cap of
+    """The row's env had the library's current solver settings: the cap of
     envs.DEFAULT_SOLVER_ITERATIONS (read from the row's recorded `opt`) on the tasks that have one,
-    brax's (no explicit value) on the others."""
-    from mmpo_jax.envs import DEFAULT_SOLVER_ITERATIONS
+    brax's (no explicit value) on the others; and the task's integrator (envs.resolve_integrator;
+    a row that records none ran Euler, every task's integrator before per-task defaults)."""
+    from mmpo_jax.envs import DEFAULT_SOLVER_ITERATIONS, resolve_integrator
 
+    opt = row.get("opt") or {}
+    if task in envs_names() and opt.get("integrator", "euler") != resolve_integrator(task):
+        return False
     if task in DEFAULT_SOLVER_ITERATIONS:
-        return (row.get("opt") or {}).get("iterations") == DEFAULT_SOLVER_ITERATIONS[task]
+        return opt.get("iterations") == DEFAULT_SOLVER_ITERATIONS[task]
     return row.get("solver_iterations") in (None, "default")
+
+
+def envs_names():
+    from mmpo_jax.envs import NAMES
+
+    return NAMES
 
 
 def _raw_default(row) -> bool:
