@@ -98,3 +98,18 @@ def jsonable_back(x: Any) -> Any:
     if isinstance(x, list):
         return [jsonable_back(v) for v in x]
     return math.nan if x is None else x
+
+
+def creatable(out: str) -> str | None:
+    """None when directory `out` exists or can be made, else why not. Probes by creating (and at
+    once removing) a temporary directory in `out` or its nearest existing ancestor: nothing stays."""
+    probe_in = os.path.abspath(out)
+    while not os.path.isdir(probe_in):
+        if os.path.exists(probe_in):
+            return f"{probe_in} is not a directory"
+        probe_in = os.path.dirname(probe_in)
+    try:
+        os.rmdir(tempfile.mkdtemp(dir=probe_in, prefix=".probe-"))
+    except OSError as e:
+        return f"cannot create a directory in {probe_in} ({e.strerror or e})"
+    return None

@@ -23,7 +23,6 @@ import math
 import os
 import signal
 import sys
-import tempfile
 import threading
 import time
 import warnings
@@ -43,21 +42,6 @@ MERGE_TIMEOUT_ENV = "MMPO_SWEEP_MERGE_TIMEOUT"
 
 # --------------------------------------------------------------------------------- run directory
 
-def _creatable(out: str) -> str | None:
-    """None when directory `out` exists or can be made, else why not. Probes by creating (and at
-    once removing) a temporary directory in `out` or its nearest existing ancestor: nothing stays."""
-    probe_in = os.path.abspath(out)
-    while not os.path.isdir(probe_in):
-        if os.path.exists(probe_in):
-            return f"{probe_in} is not a directory"
-        probe_in = os.path.dirname(probe_in)
-    try:
-        os.rmdir(tempfile.mkdtemp(dir=probe_in, prefix=".probe-"))
-    except OSError as e:
-        return f"cannot create a directory in {probe_in} ({e.strerror or e})"
-    return None
-
-
 def check_outputs(spec: SweepSpec) -> None:
     """Everything the sweep will write can be written (`check_run_dir`, TensorBoard); else UsageError."""
     check_run_dir(spec)
@@ -71,7 +55,7 @@ def check_run_dir(spec: SweepSpec) -> None:
     out = spec.out
     if os.path.exists(out) and not os.path.isdir(out):
         raise UsageError(f"out={out} exists and is not a directory")
-    why = _creatable(out)
+    why = files.creatable(out)
     if why:
         raise UsageError(f"out={out} cannot be used: {why}; choose another out=")
     if not os.path.isdir(out) or not os.listdir(out):

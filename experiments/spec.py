@@ -16,7 +16,7 @@ from mmpo_jax.config import ConfigError
 
 # keys that do not change results: allowed to differ when a run directory is resumed
 NON_IDENTITY = ("out", "name", "checkpoint_every", "progress", "devices", "distributed", "tensorboard",
-                "workers")
+                "workers", "compile_cache")
 
 
 class UsageError(ConfigError):
@@ -48,6 +48,7 @@ class SweepSpec:
     distributed: str = "auto"
     tensorboard: bool = True        # event files under <out>/tensorboard/ as each chunk finishes
     workers: str | int = 1          # "auto" or a count: pieces run side by side (experiments.workers)
+    compile_cache: str = "auto"     # "auto", "off" or a folder (experiments.compile_cache)
 
     def identity(self) -> dict[str, Any]:
         """What determines the results (compared with config.json when a run directory is reused)."""

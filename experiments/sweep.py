@@ -27,6 +27,7 @@ from typing import Any
 from mmpo_jax import config, envs, xla_flags
 from mmpo_jax.config import ALGO_HPARAMS, ALGOS, HPARAM_NAMES, ConfigError
 
+from experiments import compile_cache
 from experiments import presets as presets_lib
 from experiments.spec import NON_IDENTITY, GroupSpec, SweepSpec, UsageError, hp_from_json, hp_to_json  # noqa: F401
 
@@ -49,6 +50,9 @@ GENERAL_KEYS = {
                "and distributed off",
     "tensorboard": "on (default) or off: TensorBoard event files under <out>/tensorboard/, one run per grid point x seed, "
                    "written as each chunk finishes (tensorboard --logdir runs/)",
+    "compile_cache": "auto (default), off or a folder: JAX's persistent compilation cache, so a rerun, a resume or "
+                     "another grid of the same shapes loads its programs instead of compiling them; auto: "
+                     "$JAX_COMPILATION_CACHE_DIR, else ~/.cache/mmpo_jax/xla (experiments/compile_cache.py)",
 }
 STATIC_KEYS = tuple(config.STATIC_KEYS)  # declared once, on the StaticConfig fields
 ALL_KEYS = tuple(GENERAL_KEYS) + STATIC_KEYS + HPARAM_NAMES
@@ -267,11 +271,17 @@ def parse(argv: list[str]) -> SweepSpec:
     if tensorboard not in ("on", "off"):
         raise UsageError(f"tensorboard={tensorboard!r} is not valid; valid choices: on, off")
 
+    cache = words.get("compile_cache", "auto")
+    try:
+        compile_cache.resolve(cache, os.environ)  # an explicit folder must be creatable; nothing is made
+    except ValueError as e:
+        raise UsageError(str(e)) from None
+
     spec = SweepSpec(preset=preset.name if preset else None, tasks=tasks, seeds=seeds, groups=groups,
                      out="", checkpoint_every=checkpoint_every, progress=progress,
                      reference=preset.reference if preset else {}, argv=list(argv),
                      devices=devices, distributed=distributed, tensorboard=tensorboard == "on",
-                     workers=workers)
+                     workers=workers, compile_cache=cache)
     if "out" in words:
         spec.out = words["out"]
     else:
@@ -376,7 +386,11 @@ def main(argv: list[str] | None = None) -> int:
     except ConfigError as e:
         print(f"error: {e}", file=sys.stderr)
         raise SystemExit(2)
-    print(describe(spec), flush=True)
+    import jax
+
+    folder, why = compile_cache.resolve(spec.compile_cache, os.environ, jax.config.jax_compilation_cache_dir)
+    compile_cache.apply(folder)
+    print(describe(spec) + f"\n  compile cache: {folder or 'off'} ({why})", flush=True)
     if count > 1:
         return workers.run(spec, count)
     return runner.run_sweep(spec)
