@@ -9,6 +9,9 @@ Modes (the flags of each: `experiments.bench.flags`):
   setting and batch size: env steps/s and per-step latency.
 - `solver`, `cholesky` (`solver`): trajectory agreement of a physics-solver setting (or of the two
   Cholesky factorisations) with a baseline over the same actions, and the step latency of each.
+- `warp` (`warp_mode`, programs in `warp_sim`): MJX on MuJoCo Warp against MJX's JAX implementation
+  at the presets' batches: the library's env step, and one physics loop on each implementation
+  (compile time, ms/step, env steps/s) with the two trajectories' agreement. Needs the `warp` extra.
 - `train` (`train_mode`, programs in `training`): env steps/s of the training loop against raw
   stepping at the same batch, compile time, optionally an iteration's halves timed apart
   (`split=1`) and a profiled call (`profile=1`; HLO and trace parsing in `hlo`).

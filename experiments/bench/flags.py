@@ -24,6 +24,10 @@ Flags of every mode
 raw: batches (comma list; with order=batch_outer every task gets the first size before any task
   gets the second, order=task_outer loops tasks outermost), disable (`none`; comma list of '+'-joined
   MJX DisableBit names, e.g. `none,contact,constraint`: a diagnostic of where a step's time goes).
+warp: tasks (`all`), batches (PRESET_BATCHES: 96,192), steps, repeats, seed, perturb (1e-6: the action
+  change of the JAX yardstick), ls_iterations / solver_iterations / cholesky (one value each, as
+  envs.make takes them), raw_actions (the env-step loop's), max_seconds; every task at its default
+  integrator (`experiments.bench.warp_mode`). Needs the `warp` extra.
 solver / cholesky / integrator: batch (8), perturb (cholesky, integrator; 1e-6: the action change of its yardstick row),
   solver_actions (`uniform`, or `policy`: the actions an MMPO policy trained for solver_train_iters
   (4) iterations took closed-loop, replayed under every setting).
@@ -71,8 +75,15 @@ DEFAULTS = {
     "_sync": "", "_procs": "0", "_index": "0",
 }
 
-MODES = ("raw", "solver", "cholesky", "integrator", "train", "brax_ppo", "ours_ppo", "table3_4")
-ALONE = ("raw", "solver", "cholesky", "integrator")
+PRESET_BATCHES = "96,192"
+"""The warp mode's default batches: the presets' vmapped programs at 6 seeds x 16 envs, one grid point
+(fig3.6's groups) and two (table3.4's)."""
+
+MODE_DEFAULTS = {"warp": {"tasks": "all", "batches": PRESET_BATCHES}}
+"""Defaults a mode sets over DEFAULTS (the command's words still override them)."""
+
+MODES = ("raw", "solver", "cholesky", "integrator", "warp", "train", "brax_ppo", "ours_ppo", "table3_4")
+ALONE = ("raw", "solver", "cholesky", "integrator", "warp")
 """Modes that run alone (their own results file); the others join with commas in one process."""
 
 RAW_ACTIONS = ("uniform", "normal")
@@ -87,7 +98,7 @@ def parse_flags(argv):
     unknown mode is a SystemExit naming it and the valid choices."""
     if not argv or "=" in argv[0]:
         raise SystemExit(f"give a mode first: one of {', '.join(MODES)} (comma-joined), then key=value flags")
-    mode, flags = argv[0], dict(DEFAULTS)
+    mode, flags = argv[0], dict(DEFAULTS, **MODE_DEFAULTS.get(argv[0], {}))
     for word in argv[1:]:
         key, sep, value = word.partition("=")
         if not sep or key not in DEFAULTS:

@@ -1,7 +1,7 @@
 """The benchmark's results files, rewritten after every measurement (a run stopped by a time limit
 keeps what it measured), and `latest.json` beside them.
 
-- raw / solver / cholesky: `<out>/<card>-<date>[-mode][-tag].json` and `.md` (`Recorder`): the
+- raw / solver / cholesky / integrator / warp: `<out>/<card>-<date>[-mode][-tag].json` and `.md` (`Recorder`): the
   mode, its flags, the environment record and one row per measurement.
 - train / brax_ppo / ours_ppo / table3_4: `<out>/<card>-throughput.json` and `.md` (`ResultsDoc`),
   merged with the file already there: device, date, jax_version, env, invocations (argv, flags,
@@ -42,7 +42,7 @@ def refresh_latest(out, device_kind):
 
 
 class Recorder:
-    """Rows of one raw / solver / cholesky run; `table(rows)` renders them as markdown."""
+    """Rows of one raw / solver / cholesky / integrator / warp run; `table(rows)` renders them as markdown."""
 
     def __init__(self, out, mode, flags, card, table):
         os.makedirs(out, exist_ok=True)
