@@ -138,9 +138,14 @@ def test_compare_takes_qpos_and_qvel_apart_and_the_verdict_uses_the_tolerance():
     assert d["max_abs_dqpos"] == pytest.approx(5e-5) and d["max_abs_dqvel"] == pytest.approx(2e-6)
     assert d["first_step_diverging"] == 2 and not d["bit_identical"]
     assert warp_mode.verdict(d) == "agrees" and warp_mode.AGREE_ATOL == 1e-4
-    assert warp_mode.verdict(dict(d, max_abs_dqvel=1.5e-4)) == "differs"
+    past = dict(d, max_abs_dqvel=1.5e-4)
+    assert warp_mode.verdict(past) == "differs"
+    assert warp_mode.verdict(past, yard=(1e-4, 2e-4)) == warp_mode.SPREAD  # no farther than +perturb
+    assert warp_mode.verdict(past, yard=(1e-5, 2e-4)) == "differs"  # qpos past its own yardstick
     assert warp_mode.verdict(d, atol=1e-5) == "differs"
     assert warp_mode.verdict({"error": "x"}) is None
+    assert warp_mode.yardstick({"yard_dqpos": 1.0, "yard_dqvel": 2.0}) == (1.0, 2.0)
+    assert warp_mode.yardstick({"error": "x"}) is None and warp_mode.yardstick(None) is None
 
 
 # --------------------------------------------------------------------------- tables and files
@@ -173,6 +178,11 @@ def test_table_lists_latency_agreement_and_errors():
     assert "| reacher | 16 | jax | env | error: RuntimeError: boom |  |  |  |  |" in text
     assert "| reacher | 16 | 50 |  |  |  |  | no comparison |  |" in text
     assert "verdict (atol 0.0001)" in text
+    rows = _rows()
+    rows[2].update(max_abs_dqpos=1e-6, max_abs_dqvel=2e-4)  # past atol and past the yardstick (3e-5)
+    assert "| 1e-06 | 0.0002 | 0 | 2e-06 / 3e-05 (+1e-06) | differs |" in warp_mode.warp_table(rows)
+    rows[1]["yard_dqvel"] = 5e-4
+    assert f"| 2e-06 / 0.0005 (+1e-06) | {warp_mode.SPREAD} |" in warp_mode.warp_table(rows)
 
 
 def test_recorder_writes_the_warp_files_with_the_device(tmp_path):

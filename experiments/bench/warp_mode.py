@@ -14,9 +14,11 @@ its inputs (`lower().compile()`, compile_s) and then called once (first_call_s) 
 
 The two physics loops start from the same library reset states and take the same fixed actions
 (`solver.fixed_actions`); the Warp row records max |d qpos| and max |d qvel| over the window against
-the JAX loop (`solver.agreement`, whose first step with |dq| > 1e-6 it keeps too) and a verdict at
-AGREE_ATOL. The JAX physics row holds the yardstick: the same loop with every action moved by
-`perturb`, i.e. how far a rounding-sized change carries in that task.
+the JAX loop (`solver.agreement`, whose first step with |dq| > 1e-6 it keeps too). The JAX physics
+row holds the yardstick: the same loop with every action moved by `perturb`, i.e. how far a
+rounding-sized change carries in that task (the cholesky and integrator modes' yardstick row). The
+verdict (`verdict`): "agrees" within AGREE_ATOL, SPREAD past it but within the yardstick, "differs"
+beyond both.
 """
 
 from __future__ import annotations
@@ -123,12 +125,28 @@ def compare(traj, ref):
             "first_step_diverging": min(firsts) if firsts else None}
 
 
-def verdict(row, atol=AGREE_ATOL):
-    """'agrees' when both max |d qpos| and max |d qvel| are <= atol, 'differs' otherwise; None for a
-    row without a comparison."""
-    if row.get("max_abs_dqpos") is None or row.get("max_abs_dqvel") is None:
+SPREAD = "within jax's +perturb spread"
+"""The verdict of a trajectory past AGREE_ATOL that stays within the yardstick's (every action moved by
+`perturb` on the JAX side): a rounding-sized change carries as far in that task."""
+
+
+def verdict(row, yard=None, atol=AGREE_ATOL):
+    """'agrees' when both max |d qpos| and max |d qvel| are <= atol; else SPREAD when `yard` (the
+    yardstick's (dqpos, dqvel)) is given and neither exceeds its own; else 'differs'. None for a row
+    without a comparison."""
+    pos, vel = row.get("max_abs_dqpos"), row.get("max_abs_dqvel")
+    if pos is None or vel is None:
         return None
-    return "agrees" if max(row["max_abs_dqpos"], row["max_abs_dqvel"]) <= atol else "differs"
+    if max(pos, vel) <= atol:
+        return "agrees"
+    return SPREAD if yard is not None and pos <= yard[0] and vel <= yard[1] else "differs"
+
+
+def yardstick(row):
+    """(dqpos, dqvel) of a jax physics row's perturbed run, None for a row without it."""
+    if row is None or "yard_dqpos" not in row:
+        return None
+    return row["yard_dqpos"], row["yard_dqvel"]
 
 
 # --------------------------------------------------------------------------- tables
@@ -177,13 +195,14 @@ def agreement_lines(rows, atol=AGREE_ATOL):
     for r in (r for r in rows if r["impl"] == "warp"):
         y = yard.get(_key(r))
         ys = "" if y is None else f"{y['yard_dqpos']:.3g} / {y['yard_dqvel']:.3g} (+{y['perturb']:g})"
+        y = yardstick(y)
         head = [r["task"], r["batch"], r["steps"]]
         if r.get("max_abs_dqpos") is None:
             lines.append(_line(head + ["", "", "", ys, "no comparison", ""]))
             continue
         first = r.get("first_step_diverging")
         lines.append(_line(head + [f"{r['max_abs_dqpos']:.3g}", f"{r['max_abs_dqvel']:.3g}",
-                                   "" if first is None else first, ys, verdict(r, atol),
+                                   "" if first is None else first, ys, verdict(r, y, atol),
                                    ", ".join(r.get("overflow", [])) or "none"]))
     return lines
 
@@ -222,9 +241,9 @@ def jax_physics_row(env, batch, plan, qs, actions, moved):
     return dict(row, yard_dqpos=yard["max_abs_dqpos"], yard_dqvel=yard["max_abs_dqvel"]), ref
 
 
-def warp_physics_row(env, batch, plan, qs, actions, ref):
+def warp_physics_row(env, batch, plan, qs, actions, ref, yard=None):
     """The Warp physics loop from the same states and actions, compared with `ref` (None: no
-    comparison)."""
+    comparison); `yard`: the JAX yardstick's (dqpos, dqvel) for the verdict."""
     mj, changed, skipped = warp_sim.warp_mjmodel(env)
     model, template, sizes = warp_sim.warp_model_and_template(mj, batch)
     data = warp_sim.initial_data(template, *qs)
@@ -238,7 +257,7 @@ def warp_physics_row(env, batch, plan, qs, actions, ref):
     row["overflow"] = warp_sim.overflow_names(warp_sim.overflow_bits(out[0]))
     if ref is not None:
         row.update(compare(warp_sim.trajectory(out), ref))
-        row["verdict"] = verdict(row)
+        row["verdict"] = verdict(row, yard)
     return row
 
 
@@ -261,9 +280,9 @@ def _measure_side(impl, loop, env, batch, plan, flags, state):
         state["inputs"] = _inputs(env, batch, plan)
     qs, actions, moved = state["inputs"]
     if impl == "jax":
-        row, state["ref"] = jax_physics_row(env, batch, plan, qs, actions, moved)
-        return row
-    return warp_physics_row(env, batch, plan, qs, actions, state.get("ref"))
+        state["jax"], state["ref"] = jax_physics_row(env, batch, plan, qs, actions, moved)
+        return state["jax"]
+    return warp_physics_row(env, batch, plan, qs, actions, state.get("ref"), yardstick(state.get("jax")))
 
 
 def measure_cell(env, task, batch, plan, flags):
