@@ -88,6 +88,14 @@ def test_disable_bits_switch_physics_parts_off_and_a_bad_name_is_named():
     assert common.env_opt(common.make_env("point_mass")) is None
 
 
+@pytest.mark.slow
+def test_bench_envs_take_each_tasks_default_integrator():
+    """What a sweep of the task runs (RK4 on InvertedPendulum, Euler on Hopper), unless a mode asks."""
+    assert common.env_opt(common.make_env("inverted_pendulum"))["integrator"] == "rk4"
+    assert common.env_opt(common.make_env("hopper"))["integrator"] == "euler"
+    assert common.env_opt(common.make_env("inverted_pendulum", integrator="euler"))["integrator"] == "euler"
+
+
 # --------------------------------------------------------------------------- raw and solver
 
 def test_raw_rates_and_table():

@@ -37,10 +37,11 @@ def environment_info(flags):
 
 
 def make_env(task, ls_iterations=envs.DEFAULT_LS_ITERATIONS, solver_iterations="default", disable="none",
-             cholesky=None, episode_length=None, integrator="euler"):
+             cholesky=None, episode_length=None, integrator=None):
     """envs.make with solver options (the toy takes none). `disable` ('none' or '+'-joined MJX
     DisableBit names, e.g. 'contact' or 'constraint') switches physics parts off: a diagnostic of
-    where a step's time goes, no longer the task."""
+    where a step's time goes, no longer the task. integrator None: the task's default
+    (`envs.resolve_integrator`), what a sweep of the task runs."""
     if task == "point_mass":
         return envs.make(task, episode_length=episode_length)
     with warnings.catch_warnings():
