@@ -8,7 +8,8 @@ stored; the cache has no size limit, and deleting the folder is always safe.
 
     compile_cache=auto  (default) a folder already chosen for JAX in this process or by
                         $JAX_COMPILATION_CACHE_DIR, else $XDG_CACHE_HOME/mmpo_jax/xla
-                        (~/.cache/mmpo_jax/xla); no cache where that folder cannot be made
+                        (~/.cache/mmpo_jax/xla); no cache where that folder cannot be made or
+                        $JAX_ENABLE_COMPILATION_CACHE is false
     compile_cache=off   no persistent cache
     compile_cache=DIR   that folder
 """
@@ -43,6 +44,8 @@ def resolve(setting: str, environ: Mapping[str, str], configured: str | None = N
         if why is not None:
             raise ValueError(f"compile_cache={setting!r}: {why}; valid choices: {CHOICES}")
         return os.path.abspath(setting), "given"
+    if environ.get(ENV_ENABLE, "").strip().lower() in ("0", "false", "no", "off"):
+        return None, f"off: ${ENV_ENABLE}={environ[ENV_ENABLE]}"
     if configured:
         return configured, "set for JAX in this process"
     if environ.get(ENV_DIR):

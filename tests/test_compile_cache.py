@@ -23,6 +23,8 @@ def test_auto_keeps_a_folder_already_chosen(tmp_path):
     # JAX already pointed at a folder in this process (a script, or pytest's own cache) wins
     assert compile_cache.resolve("auto", env, configured="/some/dir")[0] == "/some/dir"
     assert compile_cache.resolve("auto", env) == (str(tmp_path / "from-env"), "$JAX_COMPILATION_CACHE_DIR")
+    # JAX's own switch, turned off outside, wins over every folder
+    assert compile_cache.resolve("auto", {**env, compile_cache.ENV_ENABLE: "false"}, "/some/dir")[0] is None
 
 
 def test_auto_default_folder_and_none_where_it_cannot_be_made(tmp_path):
