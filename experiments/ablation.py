@@ -79,7 +79,17 @@ def arms(data: dict[str, Any]) -> list[dict[str, Any]]:
     return out
 
 
+# a held level that is each task's own default (the integrator, `envs.DEFAULT_INTEGRATOR`)
+TASK_DEFAULT = "each task's default"
+
+
+def _level(factor: str, value: Any, task: str) -> Any:
+    """A held level for one task: TASK_DEFAULT resolved to that task's default integrator."""
+    return envs.resolve_integrator(task) if value == TASK_DEFAULT and factor == "integrator" else value
+
+
 def _select(all_arms, task, base, fixed):
+    fixed = {k: _level(k, v, task) for k, v in fixed.items()}
     return [a for a in all_arms if a["task"] == task and a["base"] == base
             and all(a[k] == v for k, v in fixed.items())]
 
@@ -174,7 +184,8 @@ def thesis_markdown(all_arms, defaults: dict[str, Any], random: dict[str, float]
     lines = ["| task | configuration | this library (n) | thesis | gap | KL <= 1.5 eps | KL, last 10% | ramp active, last 10% |",
              "|---|---|---:|---:|---:|---:|---:|---:|"]
     for x in _pooled(all_arms):
-        if x["algo"] != "mmpo" or any(x[k] != v for k, v in defaults.items()) or not x["scores"].size:
+        if x["algo"] != "mmpo" or any(x[k] != _level(k, v, x["task"]) for k, v in defaults.items()) \
+                or not x["scores"].size:
             continue
         th = ref.get(x["task"], {}).get(x["base"])  # None: a task or configuration the thesis has no number for
         m, s = float(x["scores"].mean()), float(x["scores"].std())
@@ -259,6 +270,8 @@ def analyse_factor(run_dirs: list[str], factor: str) -> dict[str, Any]:
     else:
         a = d[factor]
         b = next(level for level in ALTERNATIVES[factor] if level != a)
+    if factor != "integrator":  # held where each task's default is, RK4 on some tasks since that comparison
+        d["integrator"] = TASK_DEFAULT
     r = compare([x for x in all_arms if x["algo"] == "mmpo"], data["random"], factor, a, b,
                 {k: v for k, v in d.items() if k != factor})
     return {"device": data["device"], "dirs": data["dirs"], "commands": data["commands"], "factor": factor,

@@ -162,3 +162,27 @@ def test_num_envs_against_the_one_other_width(tmp_path, monkeypatch):
     arms.append({**arm("a", {"lr_decay": 1.0}, [0.0] * 3), "seeds": 3, "num_envs": 4})
     with pytest.raises(ValueError, match=r"one other width; the run directories hold \[4, 64\]"):
         ablation.analyse_factor([str(tmp_path / "r")], "num_envs")
+
+
+def test_other_factors_hold_each_tasks_default_integrator(tmp_path, monkeypatch):
+    """`--factor num_envs` on InvertedPendulum (RK4 by default) and Hopper (Euler): each task's arms at its
+    own default integrator compare, the other integrator's arms stay out of the cell and the tables."""
+    import json
+
+    rng = np.random.default_rng(7)
+    arms = [{**arm(t, {"lr_decay": 1.0, "integrator": i}, rng.normal(m, 2, 12)), "seeds": 12, "num_envs": n}
+            for t, i in (("inverted_pendulum", "rk4"), ("inverted_pendulum", "euler"), ("hopper", "euler"),
+                         ("hopper", "rk4"))
+            for n, m in ((16, 100), (1, 100 if i == "euler" and t == "inverted_pendulum" else 150))]
+    (tmp_path / "r").mkdir()
+    (tmp_path / "r" / "config.json").write_text(json.dumps({"command": "cmd"}))
+    monkeypatch.setattr(ablation, "_dir_arms", lambda d: (arms, {"inverted_pendulum": 0.0, "hopper": 0.0}, "cpu"))
+    result = ablation.analyse_factor([str(tmp_path / "r")], "num_envs")
+    cells = {c["task"]: c for c in result["comparisons"][0]["cells"]}
+    assert set(cells) == {"inverted_pendulum", "hopper"}
+    assert all(c["n_a"] == c["n_b"] == 12 for c in cells.values())  # one integrator's arm per level
+    assert cells["inverted_pendulum"]["mean_b"] > 140  # the RK4 arm, not the Euler one (100)
+    text = ablation.factor_readme(result)
+    assert "integrator=each task's default" in text
+    rows1 = text.split("num_envs=1:")[1].split("## Comparison")[0]
+    assert rows1.count("(12) |") == 2  # one row per task, the other integrator left out
