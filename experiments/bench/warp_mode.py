@@ -1,5 +1,5 @@
-"""`warp` mode: MJX on MuJoCo Warp (`impl="warp"`) against today's MJX (`impl="jax"`): step latency at
-the presets' batches and trajectory agreement.
+"""`warp` mode: MJX on MuJoCo Warp (`impl="warp"`) against MJX's JAX implementation (`impl="jax"`,
+what `envs.make` builds): step latency at the presets' batches and trajectory agreement.
 
 Per task and batch, three jitted, vmapped step loops of `steps` control steps, each compiled from
 its inputs (`lower().compile()`, compile_s) and then called once (first_call_s) and `repeats` times
@@ -156,7 +156,7 @@ def _key(r):
 
 
 def speedups(rows):
-    """{(task, batch, impl, loop): jax env-step time / this row's time} (> 1: faster than today's env
+    """{(task, batch, impl, loop): jax env-step time / this row's time} (> 1: faster than the library's env
     step) for every error-free row whose cell has an error-free jax/env row."""
     base = {_key(r): r["best_s"] for r in rows if (r["impl"], r["loop"]) == ("jax", "env") and "error" not in r}
     return {(*_key(r), r["impl"], r["loop"]): base[_key(r)] / r["best_s"]
