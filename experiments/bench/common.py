@@ -108,6 +108,20 @@ def steady_times(call, repeats, setup=None):
     return times
 
 
+def first_and_steady(call, repeats):
+    """A first `call()`, kept, then `repeats` steady calls, each blocked on:
+    (first_s, [steady seconds], the first call's output)."""
+    t0 = time.perf_counter()
+    out = block(call())
+    first_s = time.perf_counter() - t0
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        block(call())
+        times.append(time.perf_counter() - t0)
+    return first_s, times, out
+
+
 def error_text(err, limit=2000):
     return f"{type(err).__name__}: {err}"[:limit]
 

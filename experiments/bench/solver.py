@@ -19,13 +19,12 @@ and `euler` under `perturb`.
 from __future__ import annotations
 
 import itertools
-import time
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-from experiments.bench.common import block, env_opt, make_env, raw_key
+from experiments.bench.common import block, env_opt, first_and_steady, make_env, raw_key
 from experiments.bench.flags import settings, task_list
 from experiments.bench.raw import setting_label
 from mmpo_jax import envs
@@ -73,14 +72,8 @@ def compare_row(env, batch, steps, seed, repeats, base=None, perturb=0.0, action
     window for both sides alike."""
     run, keys = rollout_q(env), jax.random.split(raw_key(seed), batch)
     acts = fixed_actions(env, batch, steps, seed, perturb, actions)
-    t0 = time.perf_counter()
-    q, rew = (np.asarray(x) for x in block(run(keys, acts)))
-    first = time.perf_counter() - t0
-    times = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        block(run(keys, acts))
-        times.append(time.perf_counter() - t0)
+    first, times, out = first_and_steady(lambda: run(keys, acts), repeats)
+    q, rew = (np.asarray(x) for x in out)
     ret = rew.sum(0)
     row = {"batch": batch, "steps": steps, "first_call_s": first, "best_s": min(times),
            "step_latency_ms": 1e3 * min(times) / steps, "opt": env_opt(env), "mean_return": float(ret.mean()),

@@ -16,7 +16,7 @@ import time
 import jax
 import numpy as np
 
-from experiments.bench.common import block
+from experiments.bench.common import first_and_steady
 
 
 def carry_options(target, source, names):
@@ -141,15 +141,7 @@ def compile_physics(runner, data, actions, linalg):
 def time_physics(compiled, data, actions, repeats):
     """One first call, then `repeats` steady calls, all from `data` under `actions`, each blocked on:
     (first_s, [steady seconds], first call's (final data, (qpos, qvel)))."""
-    t0 = time.perf_counter()
-    out = block(compiled(data, actions))
-    first_s = time.perf_counter() - t0
-    times = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        block(compiled(data, actions))
-        times.append(time.perf_counter() - t0)
-    return first_s, times, out
+    return first_and_steady(lambda: compiled(data, actions), repeats)
 
 
 def trajectory(out):
