@@ -427,7 +427,7 @@ def normalized_csv(data, rows=None, boot=None) -> str:
 
 def write_report(run_dir: str | list[str], out: str | None = None, partial: bool = False) -> list[str]:
     """Write summary.md/.csv, normalized.csv and plots for one run (in place) or a merge (into `out`);
-    partial: the finished tasks of unfinished run directories too (`load_run`)."""
+    partial: the finished pieces (task x group) of unfinished run directories too (`load_run`)."""
     dirs = [run_dir] if isinstance(run_dir, str) else list(run_dir)
     data = load(dirs, partial=partial)
     out = out or dirs[0]
@@ -514,9 +514,9 @@ def main(argv: list[str] | None = None) -> int:
                     help="compare instead: is the run no worse than these (`noninferiority_rows`)? writes "
                          "comparison.md (into --out, default the first run directory) and prints it")
     ap.add_argument("--partial", action="store_true",
-                    help="report the finished tasks of run directories whose sweep has not finished (the "
+                    help="report the finished pieces (task x group) of run directories whose sweep has not finished (the "
                          "unfinished pieces are named in summary.md); needs --out, which (for one run "
-                         "directory) also becomes a run directory of the finished tasks; the run "
+                         "directory) also becomes a run directory of the finished pieces; the run "
                          "directories are left as they are")
     ap.add_argument("--margin", type=float, default=0.1,
                     help="non-inferiority margin, a share of each task's random-to-best span (default 0.1)")
@@ -533,7 +533,7 @@ def main(argv: list[str] | None = None) -> int:
             out = os.path.join(os.path.dirname(os.path.abspath(a.run_dirs[0])), f"merged-{preset}")
         dirs, paths = a.run_dirs, []
         if a.partial and len(dirs) == 1 and not os.path.exists(os.path.join(dirs[0], "results.json")):
-            paths, dirs = rundir.write_finished(dirs[0], out), [out]  # out: a run directory of the finished tasks
+            paths, dirs = rundir.write_finished(dirs[0], out), [out]  # out: a run directory of the finished pieces
         paths += write_report(dirs, out, partial=a.partial)
     except FileNotFoundError as e:
         print(f"error: {e}", file=sys.stderr)

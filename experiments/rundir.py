@@ -2,7 +2,7 @@
 
 `assemble(out)` (the sweep's last step): every parts/<task>__<group>.npz and parts/random__<task>.json
 -> metrics.npz and results.json. `collect(out, finished_only=True)` (`report --partial`): the same
-in memory for the tasks whose pieces are all finished, with the unfinished pieces named, so that an
+in memory for the finished pieces (task x group), with the unfinished ones named, so that an
 interrupted or still running sweep can be looked at without touching its run directory.
 `load_run` / `load` / `merge`: one or several run directories -> one dict of groups (seeds pooled
 where the runs are the same experiment with disjoint seeds).
@@ -57,8 +57,9 @@ def collect(out: str, finished_only: bool = False, fallback_device: str | None =
             ) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
     """(metrics, results) of the run directory `out`, as metrics.npz / results.json hold them.
 
-    finished_only: keep the tasks whose pieces and random baseline all exist, and list the other
-    pieces under results["unfinished"]; otherwise a missing part raises FileNotFoundError.
+    finished_only: keep the finished pieces (task x group) of the tasks whose random baseline exists,
+    and list the other pieces under results["unfinished"]; otherwise a missing part raises
+    FileNotFoundError.
     results["device"]: the device kinds the parts recorded, `fallback_device` (else UNRECORDED) for a
     part written without one."""
     with open(os.path.join(out, "config.json")) as f:
@@ -66,13 +67,15 @@ def collect(out: str, finished_only: bool = False, fallback_device: str | None =
     missing = unfinished(out, cfg)
     tasks = [t for t in cfg["tasks"]
              if not finished_only or (os.path.exists(random_path(out, t))
-                                      and not any(m.split("/")[0] == t for m in missing))]
+                                      and any(f"{t}/{g['name']}" not in missing for g in cfg["groups"]))]
     metrics: dict[str, np.ndarray] = {}
     groups, random, kinds = [], {}, []
     for task in tasks:
         with open(random_path(out, task)) as f:
             random[task] = json.load(f)
         for g in cfg["groups"]:
+            if finished_only and f"{task}/{g['name']}" in missing:
+                continue
             part = files.load_npz(part_path(out, task, g["name"]))
             metrics.update({f"{task}/{g['name']}/{k[2:]}": v for k, v in part.items() if k.startswith("m/")})
             kinds.append(str(part["device_kind"]) if "device_kind" in part else fallback_device or UNRECORDED)
@@ -86,11 +89,11 @@ def collect(out: str, finished_only: bool = False, fallback_device: str | None =
 
 
 def write_finished(run_dir: str, out: str) -> list[str]:
-    """The finished tasks of the unfinished sweep in `run_dir` as a run directory of their own in `out`
+    """The finished pieces of the unfinished sweep in `run_dir` as a run directory of their own in `out`
     (config.json, results.json naming the unfinished pieces, metrics.npz); `run_dir` is left as it is."""
     metrics, results = collect(run_dir, finished_only=True)
     if not results["tasks"]:
-        raise FileNotFoundError(f"{run_dir} has no finished task yet (unfinished: {', '.join(results['unfinished'])})")
+        raise FileNotFoundError(f"{run_dir} has no finished piece yet (unfinished: {', '.join(results['unfinished'])})")
     with open(os.path.join(run_dir, "config.json")) as f:
         cfg_text = f.read()
     paths = [os.path.join(out, n) for n in ("config.json", "results.json", "metrics.npz")]
@@ -116,13 +119,13 @@ def load_run(run_dir: str, curves: bool = True, partial: bool = False) -> dict[s
     """config.json + results.json + metrics.npz of a finished run directory. curves=False (what a
     `--baseline` comparison needs: final returns only) skips metrics.npz, so a directory committed
     without its curves loads too and pools with one that has them; the groups' "metrics" are empty.
-    partial: a directory without results.json gives its finished tasks (`parts.collect`), the other
+    partial: a directory without results.json gives its finished pieces (`collect`), the other
     pieces under "unfinished"."""
     if partial and os.path.exists(os.path.join(run_dir, "config.json")) \
             and not os.path.exists(os.path.join(run_dir, "results.json")):
         metrics, res = collect(run_dir, finished_only=True)
         if not res["tasks"]:
-            raise FileNotFoundError(f"{run_dir} has no finished task yet (unfinished: "
+            raise FileNotFoundError(f"{run_dir} has no finished piece yet (unfinished: "
                                     f"{', '.join(res['unfinished'])})")
     else:
         for f in ("config.json", "results.json") + (("metrics.npz",) if curves else ()):

@@ -213,7 +213,19 @@ def test_partial_report_of_an_unfinished_sweep(tmp_path, capsys):
     assert rep["tasks"] == ["hopper"] and rep["unfinished"] == [f"{d}: reacher/mmpo"]
     none = fake_parts(tmp_path / "none", ["hopper"], [], SAMPLED, RANDOM)
     assert report.main([str(none), "--partial", "--out", str(tmp_path / "rep2")]) == 2
-    assert "has no finished task yet (unfinished: hopper/mmpo)" in capsys.readouterr().err
+    assert "has no finished piece yet (unfinished: hopper/mmpo)" in capsys.readouterr().err
+
+
+def test_partial_report_keeps_the_finished_group_of_a_task(tmp_path):
+    """--partial works per piece: a task whose one group finished and the other did not is reported
+    with the finished group, the other named unfinished."""
+    d = fake_parts(tmp_path, ["hopper"], ["hopper"], SAMPLED, RANDOM)
+    cfg = json.loads((d / "config.json").read_text())
+    cfg["groups"].append(dict(cfg["groups"][0], name="rk4"))
+    atomic_write_json(str(d / "config.json"), cfg)
+    run = report.load([str(d)], partial=True)
+    assert run["tasks"] == ["hopper"] and [g["group"] for g in run["groups"]] == ["mmpo"]
+    assert run["unfinished"] == [f"{d}: hopper/rk4"]
 
 
 def test_assemble_records_the_parts_device(tmp_path):
