@@ -23,10 +23,7 @@ fppo_tasks=${FPPO_TASKS:-inverted_double_pendulum,reacher,hopper}
 common="seeds=${SEEDS:-12} total_steps=${TOTAL_STEPS:-1e6} progress=off"
 [ "$mode" = num_envs ] || common="$common num_envs=${NUM_ENVS:-64}"
 export JAX_COMPILATION_CACHE_DIR=${JAX_COMPILATION_CACHE_DIR:-$runs/.jax-cache}  # a resume skips compiling
-if command -v nvidia-cuda-mps-control >/dev/null; then
-  export CUDA_MPS_PIPE_DIRECTORY=/tmp/mps-pipe CUDA_MPS_LOG_DIRECTORY=/tmp/mps-log
-  mkdir -p $CUDA_MPS_PIPE_DIRECTORY $CUDA_MPS_LOG_DIRECTORY; nvidia-cuda-mps-control -d 2>/dev/null || true
-fi
+. "$(dirname "$0")/../../experiments/bench/gpu/mps.sh"; mps_start
 jobs=()  # "name|sweep words"
 case $mode in
   grid)
@@ -50,4 +47,5 @@ for j in "${jobs[@]}"; do
   timeout -k 5 "$limit" python3 -m experiments.sweep $words $common out="$runs/$name" > "$runs/$name.log" 2>&1 &
 done
 wait
+mps_stop
 for f in "$runs"/*.log; do echo "== $f"; grep -E "done:|error|Error|resumed|finished" "$f" | tail -3; done

@@ -12,9 +12,8 @@ set -u
 OUT=${OUT:-$PWD/returns-out}
 . "$(dirname "$0")/wheels.sh"
 : "${TASKS:=inverted_pendulum,reacher}" "${NS:=16 64 8 4}" "${VARIANTS:=}"
-R=/tmp/returns; mkdir -p $R /tmp/mps/pipe /tmp/mps/log "$OUT"
-export CUDA_MPS_PIPE_DIRECTORY=/tmp/mps/pipe CUDA_MPS_LOG_DIRECTORY=/tmp/mps/log
-nvidia-cuda-mps-control -d 2>/dev/null && echo "mps on"
+R=/tmp/returns; mkdir -p $R "$OUT"
+. "$(dirname "$0")/mps.sh"; mps_start
 set -- ${TASKS//,/ }; NT=$#; set -- $NS; NN=$#; set -- $VARIANTS
 export XLA_PYTHON_CLIENT_MEM_FRACTION=$(python3 -c "print(round(0.84 / ($NT * $NN + $#), 3))")
 sweep() {  # sweep NAME TASK N [WORD]
@@ -25,7 +24,7 @@ vname() { IFS=: read -r task n word <<< "$1"; name=$task-$n${word:+-${word//=/_}
 for task in ${TASKS//,/ }; do for n in $NS; do sweep $task-$n $task $n; done; done
 for v in $VARIANTS; do vname $v; sweep $name $task $n $word; done
 wait
-echo quit | nvidia-cuda-mps-control 2>/dev/null
+mps_stop
 compare() {  # compare NEW BASE LABEL
   [ -f $R/$1/results.json ] && [ -f $R/$2/results.json ] && \
     python3 -m experiments.report $R/$1 --baseline $R/$2 --out $R/cmp/$1 | grep "^| [A-Z]" | sed "s/^/$3 /"

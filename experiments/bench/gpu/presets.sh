@@ -15,9 +15,7 @@ mkdir -p "$OUT" "$RUNS"
 PRESETS=${1:?comma list of presets}; LIMIT=${2:-3600}
 nvidia-smi --query-gpu=name --format=csv,noheader | tee "$OUT/gpu.txt"
 export JAX_COMPILATION_CACHE_DIR=${JAX_COMPILATION_CACHE_DIR:-$RUNS/.jax-cache}  # a resume skips compiling
-export CUDA_MPS_PIPE_DIRECTORY=${CUDA_MPS_PIPE_DIRECTORY:-/tmp/mps/pipe} CUDA_MPS_LOG_DIRECTORY=${CUDA_MPS_LOG_DIRECTORY:-/tmp/mps/log}
-mkdir -p "$CUDA_MPS_PIPE_DIRECTORY" "$CUDA_MPS_LOG_DIRECTORY"
-nvidia-cuda-mps-control -d 2>/dev/null && echo "MPS daemon started"
+. "$(dirname "$0")/mps.sh"; mps_start
 workers() {  # pieces of a preset, at most 8 (experiments.workers.MAX_AUTO)
   python3 -c "from experiments import sweep, workers; print(min(len(workers.pieces(sweep.parse(['preset=$1']))), workers.MAX_AUTO))"
 }
@@ -32,7 +30,7 @@ for p in ${PRESETS//,/ }; do
     echo "rc=$? wall=$(( $(date +%s) - s ))s" >> "$RUNS/$p.walls" ) &
 done
 wait
-echo quit | nvidia-cuda-mps-control 2>/dev/null
+mps_stop
 for p in ${PRESETS//,/ }; do
   echo "== $p: $(tail -1 "$RUNS/$p.walls"), pieces done: $(ls "$RUNS/$p/parts" 2>/dev/null | grep -vc '^random')"
 done
