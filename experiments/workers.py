@@ -91,23 +91,37 @@ def resolve(spec: SweepSpec, environ=os.environ) -> int:
 # ---------------------------------------------------------------------------------- environment
 
 def child_env(count: int, gpu: bool, mps: dict | None, environ=os.environ) -> dict[str, str]:
-    """The children's environment: unbuffered output, on a GPU the memory share and MPS pipe."""
+    """The children's environment: unbuffered output, on a GPU the memory share and the MPS variables
+    of `mps` (`_start_mps`; a None value removes that variable)."""
     env = dict(environ, PYTHONUNBUFFERED="1")
     env.pop(PIECE_STOP_ENV, None)
     if gpu:
         total = float(environ.get(MEM_FRACTION_ENV) or 0.9)
         env[MEM_FRACTION_ENV] = f"{total / count:.3f}"
-        env.update(mps or {})
+        for k, v in (mps or {}).items():  # None: the variable is dropped (an MPS daemon not to use)
+            if v is None:
+                env.pop(k, None)
+            else:
+                env[k] = v
     return env
 
 
 def _start_mps(gpu: bool, count: int, environ) -> tuple[dict | None, str | None, str]:
-    """(MPS environment or None, temporary folder to remove, message)."""
+    """(MPS environment or None, temporary folder to remove, message). A daemon named by
+    CUDA_MPS_PIPE_DIRECTORY is used as it is if a JAX client computes through it; otherwise the
+    children drop its variables and time-slice the GPU."""
     if not gpu or count < 2:
         return None, None, "plain processes" + ("" if gpu else " (no GPU)")
+    from experiments.bench.procs import mps_client_failure, start_mps
+
     if environ.get("CUDA_MPS_PIPE_DIRECTORY"):
-        return None, None, f"the MPS daemon of CUDA_MPS_PIPE_DIRECTORY={environ['CUDA_MPS_PIPE_DIRECTORY']}"
-    from experiments.bench.procs import start_mps
+        daemon = f"the MPS daemon of CUDA_MPS_PIPE_DIRECTORY={environ['CUDA_MPS_PIPE_DIRECTORY']}"
+        failure = mps_client_failure(dict(environ))
+        if failure:  # e.g. a daemon whose earlier clients were killed: the children go without it
+            return ({k: None for k in ("CUDA_MPS_PIPE_DIRECTORY", "CUDA_MPS_LOG_DIRECTORY")}, None,
+                    f"{daemon} failed a JAX client ({(failure.strip().splitlines() or [failure])[-1]}); "
+                    f"plain processes without it")
+        return None, None, daemon
 
     root = tempfile.mkdtemp(prefix="mmpo-mps-")
     extra, msg = start_mps(root)
@@ -161,9 +175,23 @@ class Console:
             print(text, file=sys.stderr, flush=True)
 
 
-def _pump(pipe, console: Console, tag: str, is_err: bool) -> None:
+CUDA_REFUSED = "Unable to initialize backend 'cuda'"  # jax's words when the child gets no GPU
+
+
+def failure_advice(saw_cuda_refused: bool, how: str) -> str:
+    """What to add to a failed piece's error where its child could not open the GPU (`how`: how the
+    workers share the card, `_start_mps`'s message); otherwise nothing."""
+    if not saw_cuda_refused:
+        return ""
+    return (f"; its GPU backend did not start ({how}): an MPS daemon whose earlier clients were killed "
+            f"can refuse new ones; stop it (echo quit | nvidia-cuda-mps-control) or run with workers=1")
+
+
+def _pump(pipe, console: Console, worker: "Worker", is_err: bool) -> None:
     for line in iter(pipe.readline, ""):
-        console.relay(tag, line, is_err)
+        if is_err and CUDA_REFUSED in line:
+            worker.cuda_refused = True
+        console.relay(worker.tag, line, is_err)
     pipe.close()
 
 
@@ -171,11 +199,11 @@ class Worker:
     """One child process running one piece, and the threads relaying its stdout and stderr."""
 
     def __init__(self, spec: SweepSpec, task: str, group: str, env: dict, console: Console):
-        self.tag = f"{task}/{group}"
+        self.tag, self.cuda_refused = f"{task}/{group}", False
         cmd = [sys.executable, "-m", "experiments.worker_child", task, group, *spec.argv]
         self.proc = subprocess.Popen(cmd, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
                                      bufsize=1, start_new_session=True)  # Ctrl-C reaches it through us, once
-        self.threads = [threading.Thread(target=_pump, args=(pipe, console, self.tag, is_err), daemon=True)
+        self.threads = [threading.Thread(target=_pump, args=(pipe, console, self, is_err), daemon=True)
                         for pipe, is_err in ((self.proc.stdout, False), (self.proc.stderr, True))]
         [t.start() for t in self.threads]
 
@@ -217,24 +245,25 @@ def run(spec: SweepSpec, count: int, environ=os.environ) -> int:
     try:
         failed, interrupted = _schedule(spec, todo, count, env, Console(progress, len(todo)), environ)
     finally:
-        if mps:
+        if root:
             _stop_mps(mps, root)
-    for tag, rc in failed:
+    for tag, rc, refused in failed:
         print(f"error: piece {tag} failed ({_why(rc)}); rerun the same command to resume it from its "
-              f"last checkpoint in {spec.out}", file=sys.stderr)
+              f"last checkpoint in {spec.out}{failure_advice(refused, how)}", file=sys.stderr)
     if interrupted:
         progress.say(f"interrupted; rerun the same command to resume from the last checkpoints in {spec.out}")
         return 130
     if failed:
-        return 2 if any(rc == 2 for _, rc in failed) else 1
+        return 2 if any(rc == 2 for _, rc, _ in failed) else 1
     for task in spec.tasks:  # normally written by the task's first piece
         runner.ensure_random_baseline(spec, task, progress)
     runner.finish(spec, progress, t_start, fresh)
     return 0
 
 
-def _schedule(spec, todo, count, env, console, environ) -> tuple[list[tuple[str, int]], bool]:
-    """Keep up to `count` workers running until `todo` is done; ([(failed piece, rc)], interrupted).
+def _schedule(spec, todo, count, env, console, environ) -> tuple[list[tuple[str, int, bool]], bool]:
+    """Keep up to `count` workers running until `todo` is done; ([(failed piece, rc, whether its GPU
+    backend was refused)], interrupted).
     Ctrl-C or SIGTERM: SIGINT to every worker (each stops at its last checkpoint) and no new ones; a
     second one: SIGKILL."""
     stop_hook = _piece_stop(environ)
@@ -257,7 +286,7 @@ def _schedule(spec, todo, count, env, console, environ) -> tuple[list[tuple[str,
                     if w.proc.returncode == 0:
                         console.done += 1
                     elif not signals:
-                        failed.append((w.tag, w.proc.returncode))
+                        failed.append((w.tag, w.proc.returncode, w.cuda_refused))
                         console.say(f"[{w.tag}] worker failed ({_why(w.proc.returncode)}); "
                                     f"the other pieces go on")
                 time.sleep(0.05)

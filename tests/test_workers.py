@@ -85,6 +85,25 @@ def test_child_env_shares_the_gpu_memory():
     assert workers.MEM_FRACTION_ENV not in workers.child_env(2, False, None, {})
 
 
+def test_a_failing_external_mps_daemon_is_left_out(monkeypatch):
+    """CUDA_MPS_PIPE_DIRECTORY names a daemon: used while a JAX client computes through it; one that
+    refuses clients (its earlier clients killed) is left out of the children's environment, and the
+    daemon itself is not stopped (no folder of ours)."""
+    from experiments.bench import procs
+
+    outer = {"CUDA_MPS_PIPE_DIRECTORY": "/tmp/p", "CUDA_MPS_LOG_DIRECTORY": "/tmp/l"}
+    monkeypatch.setattr(procs, "mps_client_failure", lambda env: "")
+    assert workers._start_mps(True, 2, outer) == (None, None, "the MPS daemon of CUDA_MPS_PIPE_DIRECTORY=/tmp/p")
+    refused = "Traceback ...\nRuntimeError: Unable to initialize backend 'cuda'\n"
+    monkeypatch.setattr(procs, "mps_client_failure", lambda env: refused)
+    mps, root, how = workers._start_mps(True, 2, outer)
+    assert root is None and "failed a JAX client (RuntimeError: Unable to initialize backend 'cuda')" in how
+    env = workers.child_env(2, True, mps, dict(outer, KEEP="1"))
+    assert "CUDA_MPS_PIPE_DIRECTORY" not in env and "CUDA_MPS_LOG_DIRECTORY" not in env and env["KEEP"] == "1"
+    assert workers.failure_advice(False, how) == ""
+    assert "echo quit | nvidia-cuda-mps-control" in workers.failure_advice(True, how)
+
+
 def test_child_refuses_a_piece_not_in_the_sweep(tmp_path, monkeypatch, capsys):
     monkeypatch.chdir(tmp_path)
     assert worker_child.main(["point_mass", "trpo", *TINY, "out=never"]) == 2
@@ -241,7 +260,7 @@ def test_two_workers_equal_one_process(cli, reference):
 
 
 @pytest.mark.slow
-def test_killed_worker_resumes(cli, reference, capsys):
+def test_killed_worker_resumes(cli, reference):
     hook = {workers.PIECE_STOP_ENV: "point_mass/ppo=1:kill"}  # SIGKILL right after its first checkpoint
     p = cli(["out=killed", "workers=2"], hook)
     assert p.returncode == 1, p.stdout[-2000:] + p.stderr[-3000:]
@@ -250,9 +269,11 @@ def test_killed_worker_resumes(cli, reference, capsys):
     d = cli.root / "killed"
     assert (d / "parts" / "point_mass__mmpo.npz").exists() and not (d / "parts" / "point_mass__ppo.npz").exists()
     assert (d / "checkpoints" / "point_mass__ppo" / "2").is_dir() and not (d / "results.json").exists()
-    assert report.main([str(d), "--partial", "--out", str(d / "rep")]) == 2  # nothing finished to report
-    assert "has no finished task yet (unfinished: point_mass/ppo)" in capsys.readouterr().err
-    assert not (d / "rep").exists() and not (d / "results.json").exists()
+    rep = cli.root / "killed-rep"
+    assert report.main([str(d), "--partial", "--out", str(rep)]) == 0  # the finished piece alone
+    run = report.load([str(rep)])
+    assert [g["group"] for g in run["groups"]] == ["mmpo"] and run["unfinished"] == [f"{d}: point_mass/ppo"]
+    assert not (d / "results.json").exists()
 
     p = cli(["out=killed", "workers=2"])
     assert p.returncode == 0, p.stdout[-2000:] + p.stderr[-3000:]
