@@ -11,7 +11,8 @@ command resumes it. A worker whose parent is gone (killed outright, say by `time
 itself within a second (`worker_child.watch_parent`), so the card is free for that rerun. On a GPU each child gets one device and XLA_PYTHON_CLIENT_MEM_FRACTION = F / N
 (F: that variable where set, else 0.9); they share the card through an MPS control daemon (its
 folders in a temporary folder under /tmp) where `nvidia-cuda-mps-control` starts and serves a JAX
-client (or the daemon of CUDA_MPS_PIPE_DIRECTORY where set), else as plain processes.
+client (or the daemon of CUDA_MPS_PIPE_DIRECTORY where set and a JAX client computes through it),
+else as plain processes.
 `workers=auto`: one per piece (at most MAX_AUTO) where the runs use one GPU (one visible, or
 devices=1), else 1 (CPU, several GPUs sharded over, several hosts).
 
