@@ -117,7 +117,10 @@ def _start_mps(gpu: bool, count: int, environ) -> tuple[dict | None, str | None,
 
     if environ.get("CUDA_MPS_PIPE_DIRECTORY"):
         daemon = f"the MPS daemon of CUDA_MPS_PIPE_DIRECTORY={environ['CUDA_MPS_PIPE_DIRECTORY']}"
-        failure = mps_client_failure(dict(environ))
+        try:
+            failure = mps_client_failure(dict(environ))
+        except (OSError, subprocess.TimeoutExpired) as err:
+            failure = f"{type(err).__name__}: {err}"
         if failure:  # e.g. a daemon whose earlier clients were killed: the children go without it
             return ({k: None for k in ("CUDA_MPS_PIPE_DIRECTORY", "CUDA_MPS_LOG_DIRECTORY")}, None,
                     f"{daemon} failed a JAX client ({(failure.strip().splitlines() or [failure])[-1]}); "
