@@ -88,12 +88,19 @@ def collect(out: str, finished_only: bool = False, fallback_device: str | None =
     return metrics, results
 
 
-def write_finished(run_dir: str, out: str) -> list[str]:
-    """The finished pieces of the unfinished sweep in `run_dir` as a run directory of their own in `out`
-    (config.json, results.json naming the unfinished pieces, metrics.npz); `run_dir` is left as it is."""
+def collect_finished(run_dir: str) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
+    """`collect(run_dir, finished_only=True)`; FileNotFoundError naming the unfinished pieces where
+    no piece has finished yet."""
     metrics, results = collect(run_dir, finished_only=True)
     if not results["tasks"]:
         raise FileNotFoundError(f"{run_dir} has no finished piece yet (unfinished: {', '.join(results['unfinished'])})")
+    return metrics, results
+
+
+def write_finished(run_dir: str, out: str) -> list[str]:
+    """The finished pieces of the unfinished sweep in `run_dir` as a run directory of their own in `out`
+    (config.json, results.json naming the unfinished pieces, metrics.npz); `run_dir` is left as it is."""
+    metrics, results = collect_finished(run_dir)
     with open(os.path.join(run_dir, "config.json")) as f:
         cfg_text = f.read()
     paths = [os.path.join(out, n) for n in ("config.json", "results.json", "metrics.npz")]
@@ -119,14 +126,11 @@ def load_run(run_dir: str, curves: bool = True, partial: bool = False) -> dict[s
     """config.json + results.json + metrics.npz of a finished run directory. curves=False (what a
     `--baseline` comparison needs: final returns only) skips metrics.npz, so a directory committed
     without its curves loads too and pools with one that has them; the groups' "metrics" are empty.
-    partial: a directory without results.json gives its finished pieces (`collect`), the other
+    partial: a directory without results.json gives its finished pieces (`collect_finished`), the other
     pieces under "unfinished"."""
     if partial and os.path.exists(os.path.join(run_dir, "config.json")) \
             and not os.path.exists(os.path.join(run_dir, "results.json")):
-        metrics, res = collect(run_dir, finished_only=True)
-        if not res["tasks"]:
-            raise FileNotFoundError(f"{run_dir} has no finished piece yet (unfinished: "
-                                    f"{', '.join(res['unfinished'])})")
+        metrics, res = collect_finished(run_dir)
     else:
         for f in ("config.json", "results.json") + (("metrics.npz",) if curves else ()):
             if not os.path.exists(os.path.join(run_dir, f)):
