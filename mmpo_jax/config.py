@@ -38,7 +38,7 @@ DATA_HANDLING = ("vecnormalize", "ppo1")
 # StaticConfig fields added after runs were first checkpointed, with the value those runs implicitly had.
 ADDED_FIELDS = {"action_bounds": "clip", "learner_unroll": 1, "solver_iterations": None, "activation": "relu",
                 "mean_output": "linear", "data": "vecnormalize", "value_clip": True,
-                "integrator": "euler"}
+                "integrator": "euler", "contacts": "brax"}
 
 
 def _key(kind: str, choices: tuple[str, ...] = ()):
@@ -95,6 +95,9 @@ class StaticConfig:
         own default is "euler"; `default_static` (what sweeps use) takes the task's,
         envs.DEFAULT_INTEGRATOR (RK4 on InvertedPendulum and InvertedDoublePendulum). Only "euler"
         for the toy task.
+      contacts: which geoms collide (`envs.make`'s `contacts`): "brax" (brax's models) or "gym" (gym's
+        -v2 XMLs: every body geom meets the floor on Hopper, Walker2d and HalfCheetah, Hopper's geoms
+        also each other; the same model on the other tasks). Only "brax" for the toy task.
     """
 
     algo: str = "mmpo"
@@ -124,6 +127,7 @@ class StaticConfig:
     data: str = _key("choice", DATA_HANDLING)("vecnormalize")
     value_clip: bool = _key("bool")(True)
     integrator: str = _key("choice", envs.INTEGRATORS)("euler")
+    contacts: str = _key("choice", envs.CONTACTS)("brax")
 
     @property
     def obs_clip(self) -> float:
@@ -309,6 +313,9 @@ def validate_static(cfg: StaticConfig) -> None:
         if cfg.task in envs.TOY_NAMES:
             raise ConfigError(f"solver_iterations={cfg.solver_iterations} is not valid for task {cfg.task!r}, "
                               f"which has no physics solver; valid choices: None, or a task of {', '.join(envs.NAMES)}")
+    if cfg.contacts != "brax" and cfg.task in envs.TOY_NAMES:
+        raise ConfigError(f"contacts={cfg.contacts!r} is not valid for task {cfg.task!r}, which has no "
+                          f"physics contacts; valid choices: brax, or a task of {', '.join(envs.NAMES)}")
     if cfg.integrator != "euler" and cfg.task in envs.TOY_NAMES:
         raise ConfigError(f"integrator={cfg.integrator!r} is not valid for task {cfg.task!r}, which has no "
                           f"physics integrator; valid choices: euler, or a task of {', '.join(envs.NAMES)}")

@@ -388,6 +388,19 @@ CHOLESKY_CHOICES = ("jax", "unrolled")
 INTEGRATORS = ("euler", "rk4")
 """`make(name, integrator=...)`: MuJoCo's semi-implicit Euler (brax's models) or RK4."""
 
+CONTACTS = ("brax", "gym")
+"""`make(name, contacts=...)`: which geoms collide. "brax": brax's models, where only some geoms touch
+the floor (Hopper: the foot; Walker2d: the torso and both feet; HalfCheetah: the head, thighs and
+feet). "gym": as gym's -v2 XMLs, every geom of the body touches the floor, and on Hopper the body's
+geoms also touch each other (frictionless, condim 1; MuJoCo leaves out parent-child pairs), see
+GYM_CONTACTS. On the other four tasks both are the same model (no geom can collide in either)."""
+
+GYM_CONTACTS = {"hopper": "self", "walker2d": "floor", "halfcheetah": "floor"}
+"""The tasks whose contacts `contacts="gym"` changes: "floor" sets contype 1 on every geom of a body
+(gym's default geom: contype 1, conaffinity 0, so body geoms meet the floor alone); "self" also sets
+conaffinity 1 and condim 1 on them (gym's Hopper: contype = conaffinity = 1, condim 1; a contact takes
+the larger condim of its two geoms, so floor contacts keep the floor's 3)."""
+
 BASE_INTEGRATOR = "euler"
 DEFAULT_INTEGRATOR = {"inverted_pendulum": "rk4", "inverted_double_pendulum": "rk4"}
 """`make`'s per-task integrator when the argument is None; BASE_INTEGRATOR on the tasks not listed.
@@ -415,6 +428,25 @@ swimmer, hopper; walker2d uses it too). halfcheetah keeps "jax", for which no GP
 point_mass has no MJX."""
 
 
+def _set_contacts(brax_env, name: str, contacts: str) -> None:
+    """Rebuild the brax System with gym's -v2 contact set (`contacts="gym"`, GYM_CONTACTS) on the
+    tasks where it differs from brax's; "brax" and the other tasks leave the model as it is."""
+    mode = GYM_CONTACTS.get(name) if contacts == "gym" else None
+    if mode is None:
+        return
+    import copy
+
+    from brax.io import mjcf
+
+    mj = copy.copy(brax_env.sys.mj_model)
+    body = mj.geom_bodyid > 0  # the world body's geom is the floor
+    mj.geom_contype[body] = 1
+    if mode == "self":
+        mj.geom_conaffinity[body] = 1
+        mj.geom_condim[body] = 1
+    brax_env.sys = mjcf.load_model(mj)
+
+
 def resolve_cholesky(name: str, cholesky: str | None = None) -> str:
     """The Cholesky choice `make(name, cholesky=...)` uses: the argument, else DEFAULT_CHOLESKY[name].
     Raises ValueError naming the bad value and CHOLESKY_CHOICES."""
@@ -431,7 +463,7 @@ def for_static(static) -> Env:
     DEFAULT_SOLVER_ITERATIONS or brax's)."""
     solver = "default" if static.solver_iterations is None else static.solver_iterations
     return make(static.task, episode_length=static.episode_length, solver_iterations=solver,
-                integrator=static.integrator)
+                integrator=static.integrator, contacts=static.contacts)
 
 
 def make(
@@ -441,6 +473,7 @@ def make(
     ls_iterations: int | None = DEFAULT_LS_ITERATIONS,
     cholesky: str | None = None,
     integrator: str | None = None,
+    contacts: str = "brax",
     **options,
 ) -> Env:
     """Build a task by name (NAMES or TOY_NAMES).
@@ -458,6 +491,8 @@ def make(
       brax's models, all seven tasks) or "rk4" (fourth-order Runge-Kutta, as gym's -v2 XMLs of every
       task but HalfCheetah set it; about four dynamics evaluations per physics step instead of one);
       None: DEFAULT_INTEGRATOR's per-task choice (`resolve_integrator`). Only "euler" for the toy.
+    contacts: which geoms collide, one of CONTACTS: "brax" (brax's models) or "gym" (gym's -v2 XMLs:
+      every body geom meets the floor, Hopper's also each other; GYM_CONTACTS). Only "brax" for the toy.
     options: passed to the brax environment's constructor (e.g. reset_noise_scale) or to
       `PointMass` (speed, action_cost, terminate_distance).
     """
@@ -467,6 +502,8 @@ def make(
     if length < 1:
         raise ValueError(f"episode_length must be >= 1, got {length}")
     cholesky = resolve_cholesky(name, cholesky)
+    if contacts not in CONTACTS:
+        raise ValueError(f"unknown contacts={contacts!r}; valid choices: {', '.join(CONTACTS)}")
     explicit_integrator = integrator is not None
     integrator = resolve_integrator(name, integrator)
     if solver_iterations == "default":
@@ -477,9 +514,9 @@ def make(
                          "(brax's value) or an integer >= 1")
     if name == "point_mass":
         if solver_iterations is not None or ls_iterations not in (None, DEFAULT_LS_ITERATIONS) \
-                or (explicit_integrator and integrator != "euler"):
+                or (explicit_integrator and integrator != "euler") or contacts != "brax":
             raise ValueError("point_mass has no physics solver options (solver_iterations, ls_iterations, "
-                             "integrator)")
+                             "integrator, contacts)")
         return PointMass(episode_length=length, **options)
     if name == "swimmer":
         brax_env = _mjx_swimmer_class()(**options)
@@ -488,5 +525,6 @@ def make(
         from brax import envs as brax_envs
 
         brax_env = brax_envs.get_environment(name, backend="mjx", **options)
+    _set_contacts(brax_env, name, contacts)
     brax_iterations = _set_solver_options(brax_env, solver_iterations, ls_iterations, integrator)
     return BraxEnv(name, brax_env, length, cholesky, brax_iterations)

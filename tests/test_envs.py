@@ -322,3 +322,57 @@ def test_nested_vmaps_of_an_mjx_step_equal_the_flat_one(mjx, name):
     np.testing.assert_array_equal(terminated, r.terminated[0])
     np.testing.assert_array_equal(truncated, r.truncated[0])
     np.testing.assert_array_equal(final_obs, r.final_obs[0])
+
+
+def test_contacts_key_refuses_a_bad_value_and_the_toy():
+    from mmpo_jax.config import ConfigError, StaticConfig, validate_static
+
+    with pytest.raises(ValueError, match="contacts='soft'; valid choices: brax, gym"):
+        envs.make("hopper", contacts="soft")
+    with pytest.raises(ValueError, match="contacts"):
+        envs.make("point_mass", contacts="gym")
+    with pytest.raises(ConfigError, match="contacts='gym' is not valid for task 'point_mass'"):
+        validate_static(StaticConfig(task="point_mass", contacts="gym"))
+    with pytest.raises(ConfigError, match="contacts='all'; valid choices: brax, gym"):
+        validate_static(StaticConfig(task="hopper", contacts="all"))
+    assert "contacts" not in StaticConfig(task="hopper").identity()  # older checkpoints resume
+    assert StaticConfig(task="hopper", contacts="gym").identity()["contacts"] == "gym"
+
+
+def _model_arrays(mj):
+    import numpy as np
+
+    return {k: getattr(mj, k) for k in dir(mj) if not k.startswith("_")
+            and isinstance(getattr(mj, k), np.ndarray)}
+
+
+@pytest.mark.slow
+def test_gym_contacts_change_only_which_geoms_collide():
+    """contacts="gym": every body geom of Hopper, Walker2d and HalfCheetah gets contype 1 (it meets the
+    floor, as in gym's -v2 XMLs), Hopper's also conaffinity 1 and condim 1 (its geoms meet each other,
+    frictionless); every other model array and the solver options stay brax's / the library's; the
+    other four tasks get the same model."""
+    import numpy as np
+
+    collision = {"geom_contype", "geom_conaffinity", "geom_condim"}
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        for name in envs.NAMES:
+            a, b = envs.make(name), envs.make(name, contacts="gym")
+            ma, mb = _model_arrays(a.sys.mj_model), _model_arrays(b.sys.mj_model)
+            assert ma.keys() == mb.keys()
+            differ = {k for k in ma if ma[k].shape != mb[k].shape or not np.array_equal(ma[k], mb[k])}
+            body = ma["geom_bodyid"] > 0
+            mode = envs.GYM_CONTACTS.get(name)
+            if mode is None:
+                assert differ == set(), name
+                continue
+            assert mb["geom_contype"][body].tolist() == [1] * int(body.sum()), name
+            assert mb["geom_contype"][~body].tolist() == ma["geom_contype"][~body].tolist()
+            want_aff = 1 if mode == "self" else 0
+            assert mb["geom_conaffinity"][body].tolist() == [want_aff] * int(body.sum()), name
+            assert mb["geom_condim"][body].tolist() == [1 if mode == "self" else 3] * int(body.sum()), name
+            assert "geom_contype" in differ and differ <= collision, (name, differ)
+            for field in ("iterations", "ls_iterations", "integrator", "timestep"):
+                assert getattr(b.sys.opt, field) == getattr(a.sys.opt, field), (name, field)
+            assert np.array_equal(np.asarray(b.sys.geom_contype), mb["geom_contype"])  # what MJX collides
