@@ -8,6 +8,7 @@ from experiments import ablation
 
 def arm(task, factor_levels, scores, base="MMPO (eps=0.015)"):
     levels = {"lr_decay": 0.0, "kl_direction": 0.0, "data": "vecnormalize", "mean_output": "linear", "integrator": "euler",
+              "contacts": "brax",
               **factor_levels}
     return {"task": task, "algo": "mmpo", "base": base, "scores": np.asarray(scores, float), **levels}
 
@@ -52,6 +53,17 @@ def test_integrator_is_a_factor_of_its_own():
     assert r["choice"] == "rk4" and r["cells"][0]["n_a"] == 12 and r["cells"][0]["n_b"] == 12
     held = ablation.compare(arms, {"a": 0.0}, "lr_decay", 0.0, 1.0, {"integrator": "euler"})
     assert held["cells"] == []  # no constant-rate arm: nothing to compare, the RK4 arm is not pooled in
+
+
+def test_contacts_is_a_factor_of_its_own_and_held_at_brax_elsewhere():
+    """gym-contact arms compare against brax-contact arms; the full analysis' KL-direction decision,
+    which pools over data handling and mean output, leaves them out."""
+    rng = np.random.default_rng(4)
+    arms = [arm("a", {"lr_decay": 1.0, "contacts": c}, rng.normal(m, 2, 12)) for c, m in (("brax", 100), ("gym", 90))]
+    r = ablation.compare(arms, {"a": 0.0}, "contacts", "brax", "gym", {"lr_decay": 1.0})
+    assert r["choice"] == "brax" and r["cells"][0]["n_a"] == 12 and r["cells"][0]["n_b"] == 12
+    assert ablation.library_defaults()["contacts"] == "brax"
+    assert ablation.ALTERNATIVES["contacts"] == ("brax", "gym")
 
 
 def test_thesis_table_marks_tasks_without_a_thesis_number():
