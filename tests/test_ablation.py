@@ -56,8 +56,8 @@ def test_integrator_is_a_factor_of_its_own():
 
 
 def test_contacts_is_a_factor_of_its_own_and_held_at_brax_elsewhere():
-    """gym-contact arms compare against brax-contact arms; the full analysis' KL-direction decision,
-    which pools over data handling and mean output, leaves them out."""
+    """gym-contact arms compare against brax-contact arms of the same task and base; the library's
+    level is brax's."""
     rng = np.random.default_rng(4)
     arms = [arm("a", {"lr_decay": 1.0, "contacts": c}, rng.normal(m, 2, 12)) for c, m in (("brax", 100), ("gym", 90))]
     r = ablation.compare(arms, {"a": 0.0}, "contacts", "brax", "gym", {"lr_decay": 1.0})
