@@ -96,6 +96,21 @@ def test_bench_envs_take_each_tasks_default_integrator():
     assert common.env_opt(common.make_env("inverted_pendulum", integrator="euler"))["integrator"] == "euler"
 
 
+@pytest.mark.slow
+def test_bench_envs_pass_the_contact_set_through():
+    gym = common.make_env("hopper", contacts="gym").sys.mj_model
+    assert gym.geom_contype.tolist() == [0, 1, 1, 1, 1]  # the floor, then every body geom
+    assert common.make_env("hopper").sys.mj_model.geom_contype.tolist() == [0, 0, 0, 0, 1]
+
+
+def test_contacts_mode_refuses_the_toy_task():
+    from experiments.bench.cli import main
+
+    with pytest.raises(SystemExit, match="contacts mode compares MJX tasks"):
+        main(["contacts", "tasks=point_mass", "out=/nonexistent/x"])
+    assert not os.path.exists("/nonexistent/x")
+
+
 # --------------------------------------------------------------------------- raw and solver
 
 def test_raw_rates_and_table():

@@ -8,6 +8,7 @@ the results (`experiments.bench.results`). Bad input exits with status 2, before
     python -m experiments.bench solver tasks=hopper,halfcheetah ls_iterations=8 batch=8 steps=150
     python -m experiments.bench cholesky tasks=all batch=8 steps=300
     python -m experiments.bench integrator tasks=hopper,walker2d batch=8 steps=300
+    python -m experiments.bench contacts tasks=hopper,walker2d,halfcheetah batch=192 steps=100
     python -m experiments.bench warp tasks=all batches=96,192 steps=100 repeats=3
 """
 
@@ -27,13 +28,14 @@ from mmpo_jax import xla_flags
 
 
 def _alone(mode, flags, words):
-    """raw / solver / cholesky / integrator / warp: their own Recorder file."""
+    """raw / solver / cholesky / integrator / contacts / warp: their own Recorder file."""
     from experiments.bench import raw, solver, warp_mode
     from experiments.bench.results import Recorder
 
     run, table = {"raw": (raw.run_raw, raw.raw_table), "solver": (solver.run_solver, solver.solver_table),
                   "cholesky": (solver.run_cholesky, solver.cholesky_table),
                   "integrator": (solver.run_integrator, solver.integrator_table),
+                  "contacts": (solver.run_contacts, solver.contacts_table),
                   "warp": (warp_mode.run_warp, warp_mode.warp_table)}[mode]
     if mode == "warp":
         warp_mode.check(flags)  # bad flags or a missing package: exit 2 before any file exists

@@ -37,17 +37,18 @@ def environment_info(flags):
 
 
 def make_env(task, ls_iterations=envs.DEFAULT_LS_ITERATIONS, solver_iterations="default", disable="none",
-             cholesky=None, episode_length=None, integrator=None):
+             cholesky=None, episode_length=None, integrator=None, contacts="brax"):
     """envs.make with solver options (the toy takes none). `disable` ('none' or '+'-joined MJX
     DisableBit names, e.g. 'contact' or 'constraint') switches physics parts off: a diagnostic of
     where a step's time goes, no longer the task. integrator None: the task's default
-    (`envs.resolve_integrator`), what a sweep of the task runs."""
+    (`envs.resolve_integrator`), what a sweep of the task runs. contacts: `envs.make`'s."""
     if task == "point_mass":
         return envs.make(task, episode_length=episode_length)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         env = envs.make(task, episode_length=episode_length, ls_iterations=ls_iterations,
-                        solver_iterations=solver_iterations, cholesky=cholesky, integrator=integrator)
+                        solver_iterations=solver_iterations, cholesky=cholesky, integrator=integrator,
+                        contacts=contacts)
     if disable != "none":
         from mujoco import mjx
 

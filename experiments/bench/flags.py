@@ -28,7 +28,8 @@ warp: tasks (`all`), batches (PRESET_BATCHES: 96,192), steps, repeats, seed, per
   change of the JAX yardstick), ls_iterations / solver_iterations / cholesky (one value each, as
   envs.make takes them), raw_actions (the env-step loop's), max_seconds; every task at its default
   integrator (`experiments.bench.warp_mode`). Needs the `warp` extra.
-solver / cholesky / integrator: batch (8), perturb (cholesky, integrator; 1e-6: the action change of its yardstick row),
+solver / cholesky / integrator / contacts: batch (8), perturb (cholesky, integrator, contacts; 1e-6: the action
+  change of its yardstick row),
   solver_actions (`uniform`, or `policy`: the actions an MMPO policy trained for solver_train_iters
   (4) iterations took closed-loop, replayed under every setting).
 train: algo (mmpo), runs (12; mmpo alternates Table 3.4's two points), num_envs (16), iterations
@@ -82,8 +83,9 @@ PRESET_BATCHES = "96,192"
 MODE_DEFAULTS = {"warp": {"tasks": "all", "batches": PRESET_BATCHES}}
 """Defaults a mode sets over DEFAULTS (the command's words still override them)."""
 
-MODES = ("raw", "solver", "cholesky", "integrator", "warp", "train", "brax_ppo", "ours_ppo", "table3_4")
-ALONE = ("raw", "solver", "cholesky", "integrator", "warp")
+MODES = ("raw", "solver", "cholesky", "integrator", "contacts", "warp", "train", "brax_ppo", "ours_ppo", "table3_4")
+ALONE = ("raw", "solver", "cholesky", "integrator", "contacts", "warp")
+COMPARE_MODES = ("solver", "cholesky", "integrator", "contacts")  # physics settings: MJX tasks only
 """Modes that run alone (their own results file); the others join with commas in one process."""
 
 RAW_ACTIONS = ("uniform", "normal")
@@ -113,6 +115,10 @@ def parse_flags(argv):
         raise SystemExit(f"unknown mode {', '.join(map(repr, bad)) or repr(mode)}; use one of {', '.join(MODES)} (comma-joined)")
     if len(modes) > 1 and set(ALONE) & set(modes):
         raise SystemExit(f"{', '.join(ALONE)} run alone (their own files); got {mode!r}")
+    if mode in COMPARE_MODES and flags["tasks"] != "all":
+        toys = [t for t in flags["tasks"].split(",") if t not in envs.NAMES]
+        if toys:
+            raise SystemExit(f"{mode} mode compares MJX tasks; {toys} not in envs.NAMES={envs.NAMES}")
     return mode, flags
 
 

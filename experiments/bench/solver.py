@@ -139,11 +139,8 @@ def run_solver(flags, rec):
 
 
 def _mjx_tasks(flags, mode):
-    tasks = task_list(flags["tasks"])
-    toys = [t for t in tasks if t not in envs.NAMES]
-    if toys:
-        raise SystemExit(f"{mode} mode compares MJX tasks; {toys} not in envs.NAMES={envs.NAMES}")
-    return tasks
+    """The tasks of a comparison mode (parse_flags has refused the toy there, `flags.COMPARE_MODES`)."""
+    return task_list(flags["tasks"])
 
 
 def _compare_choices(flags, rec, key, choices, default_of):
@@ -172,6 +169,16 @@ def run_integrator(flags, rec):
     """envs.make's integrators (Euler, brax's models, the baseline; RK4, what gym's -v2
     XMLs of every task but HalfCheetah set), and Euler under a `perturb`-sized change of the actions as the yardstick."""
     _compare_choices(flags, rec, "integrator", envs.INTEGRATORS, envs.resolve_integrator)
+
+
+def run_contacts(flags, rec):
+    """envs.make's contact sets (brax's, the baseline; gym's -v2, `envs.GYM_CONTACTS`), and brax's under a
+    `perturb`-sized change of the actions as the yardstick: what gym's set costs per step."""
+    _compare_choices(flags, rec, "contacts", envs.CONTACTS, lambda task: "brax")
+
+
+def contacts_table(rows):
+    return choices_table(rows, "contacts")
 
 
 def choices_table(rows, key):
