@@ -34,8 +34,8 @@ Conventions:
   but HalfCheetah use (brax's copies of the Hopper and Walker2d XMLs note that they removed it).
 - MJX's dense Cholesky factor and solves (`cholesky=`): `mmpo_jax.small_linalg`'s unrolled
   elementwise version ("unrolled") or jax.scipy.linalg's ("jax": LAPACK on CPU, cuSOLVER / cuBLAS
-  batched calls on GPU). `DEFAULT_CHOLESKY` picks per task from GPU measurements ("unrolled" on six
-  tasks, "jax" on halfcheetah); `make(name, cholesky=...)` overrides it. Trajectories agree
+  batched calls on GPU). `DEFAULT_CHOLESKY` picks per task from GPU measurements ("unrolled" on all
+  seven); `make(name, cholesky=...)` overrides it. Trajectories agree
   to rounding (`tests/test_small_linalg.py`, `python -m experiments.bench cholesky`).
 - `point_mass` (TOY_NAMES) is a tiny pure-JAX task with the same interface, for fast CPU tests.
 """
@@ -419,12 +419,13 @@ def resolve_integrator(name: str, integrator: str | None = None) -> str:
         raise ValueError(f"unknown integrator={integrator!r}; valid choices: {', '.join(INTEGRATORS)}")
     return integrator
 
-DEFAULT_CHOLESKY = {name: "unrolled" for name in NAMES} | {"halfcheetah": "jax", "point_mass": "jax"}
+DEFAULT_CHOLESKY = {name: "unrolled" for name in NAMES} | {"point_mass": "jax"}
 """`make`'s per-task `cholesky` when the argument is None.
 
-"unrolled" where a GPU ran raw stepping and training faster with it
+"unrolled" on the seven tasks, where a GPU ran raw stepping and training faster with it
 (`benchmarks/nvidia-h100-2026-12-16-cholesky/`: inverted_pendulum, inverted_double_pendulum, reacher,
-swimmer, hopper; walker2d uses it too). halfcheetah keeps "jax", for which no GPU comparison exists.
+swimmer, hopper; walker2d uses it too) and raw stepping at Table 3.4's batch
+(`benchmarks/nvidia-h100-2026-12-22-cholesky-contacts/`: halfcheetah, 15% less per step).
 point_mass has no MJX."""
 
 
