@@ -84,6 +84,7 @@ def test_bench_integrator_mode_table_and_toy_refusal():
     assert "max abs dq vs euler" in table[0] and len(table) == 4
     assert table[2].startswith("| hopper | euler | same | 1.000 |") and "(baseline)" in table[2]
     assert table[3].startswith("| hopper | rk4 | same | 3.500 |") and "| 0.04 | 0 | euler |" in table[3]
+    from experiments.bench.flags import parse_flags
+
     with pytest.raises(SystemExit, match="integrator mode compares MJX tasks"):
-        solver.run_integrator({"tasks": "point_mass", "batch": "2", "steps": "3", "seed": "0", "repeats": "1",
-                               "perturb": "1e-6"}, None)
+        parse_flags(["integrator", "tasks=point_mass", "batch=2"])
