@@ -120,8 +120,9 @@ def test_make_rejects_an_unknown_cholesky():
 def test_the_default_cholesky_is_per_task_and_the_argument_overrides_it(monkeypatch):
     monkeypatch.setenv("MMPO_JAX_CHOLESKY", "jax")  # no longer read: the choice is make's argument alone
     assert set(envs.DEFAULT_CHOLESKY) == set(envs.NAMES) | set(envs.TOY_NAMES)
-    assert envs.resolve_cholesky("hopper") == "unrolled" and envs.resolve_cholesky("halfcheetah") == "jax"
-    assert envs.resolve_cholesky("halfcheetah", "unrolled") == "unrolled"  # the argument wins
+    assert envs.resolve_cholesky("hopper") == "unrolled" and envs.resolve_cholesky("halfcheetah") == "unrolled"
+    assert envs.resolve_cholesky("halfcheetah", "jax") == "jax"  # the argument wins
+    assert envs.resolve_cholesky("point_mass") == "jax"  # no MJX
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         assert envs.make("inverted_pendulum").cholesky == "unrolled"
