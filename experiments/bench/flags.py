@@ -85,8 +85,9 @@ MODE_DEFAULTS = {"warp": {"tasks": "all", "batches": PRESET_BATCHES}}
 
 MODES = ("raw", "solver", "cholesky", "integrator", "contacts", "warp", "train", "brax_ppo", "ours_ppo", "table3_4")
 ALONE = ("raw", "solver", "cholesky", "integrator", "contacts", "warp")
-COMPARE_MODES = ("solver", "cholesky", "integrator", "contacts")  # physics settings: MJX tasks only
 """Modes that run alone (their own results file); the others join with commas in one process."""
+COMPARE_MODES = ("solver", "cholesky", "integrator", "contacts")
+"""Modes that compare physics settings: MJX tasks only (parse_flags refuses the toy)."""
 
 RAW_ACTIONS = ("uniform", "normal")
 FLAG_CHOICES = {"async_copies": ("0", "1"), "command_buffers": ("0", "1"), "raw_actions": RAW_ACTIONS,
