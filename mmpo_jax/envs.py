@@ -393,7 +393,9 @@ CONTACTS = ("brax", "gym")
 the floor (Hopper: the foot; Walker2d: the torso and both feet; HalfCheetah: the head, thighs and
 feet). "gym": as gym's -v2 XMLs, every geom of the body touches the floor, and on Hopper the body's
 geoms also touch each other (frictionless, condim 1; MuJoCo leaves out parent-child pairs), see
-GYM_CONTACTS. On the other four tasks both are the same model (no geom can collide in either)."""
+GYM_CONTACTS. On the other four tasks "gym" changes nothing: no geom of brax's models can collide
+there, nor of gym's InvertedPendulum, Reacher and Swimmer XMLs (contype 0; Swimmer's collisions are
+predefined, with no pairs)."""
 
 GYM_CONTACTS = {"hopper": "self", "walker2d": "floor", "halfcheetah": "floor"}
 """The tasks whose contacts `contacts="gym"` changes: "floor" sets contype 1 on every geom of a body
