@@ -138,17 +138,12 @@ def run_solver(flags, rec):
                   f"max|dq| {row['max_abs_dq']:.3g}", flush=True)
 
 
-def _mjx_tasks(flags, mode):
-    """The tasks of a comparison mode (parse_flags has refused the toy there, `flags.COMPARE_MODES`)."""
-    return task_list(flags["tasks"])
-
-
 def _compare_choices(flags, rec, key, choices, default_of):
     """Rows for `key` = each of `choices` (the first is the baseline), then the baseline with every
     action moved by `perturb`, on the same actions and initial states (library solver defaults)."""
     batch, steps, seed, repeats = _sizes(flags)
     perturb = float(flags["perturb"])
-    for task in _mjx_tasks(flags, key):
+    for task in task_list(flags["tasks"]):  # MJX tasks: parse_flags refuses the toy (flags.COMPARE_MODES)
         base = None
         for value, dx in [(c, 0.0) for c in choices] + [(choices[0], perturb)]:
             row, out = compare_row(make_env(task, **{key: value}), batch, steps, seed, repeats, base, dx)
