@@ -28,8 +28,16 @@ def watch_parent(parent: int, poll_s: float = 0.5) -> threading.Thread:
     return t
 
 
+def accept_interrupts() -> None:
+    """Let SIGINT raise KeyboardInterrupt here even where this process inherited it ignored: a shell
+    without job control starts `cmd &` with SIGINT ignored, and its children inherit that, but the
+    parent stops its workers with SIGINT (each then ends at its last checkpoint)."""
+    signal.signal(signal.SIGINT, signal.default_int_handler)
+
+
 def main(argv: list[str]) -> int:
     """Run one piece; exit status 2 for words that do not parse or a piece the sweep does not have."""
+    accept_interrupts()
     task, group, words = argv[0], argv[1], argv[2:]
     if os.environ.get(PARENT_ENV, "").isdigit():
         watch_parent(int(os.environ[PARENT_ENV]))

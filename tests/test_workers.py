@@ -123,7 +123,8 @@ def test_interrupt_reaches_every_worker_and_starts_no_more(monkeypatch, capsys):
     class Sleeper:  # a worker that waits until interrupted, then exits as a sweep does (130)
         def __init__(self, spec, task, group, env, console):
             self.tag = f"{task}/{group}"
-            code = "import time\ntry:\n    time.sleep(120)\nexcept KeyboardInterrupt:\n    raise SystemExit(130)"
+            code = ("import time\nfrom experiments.worker_child import accept_interrupts\naccept_interrupts()\n"
+                    "try:\n    time.sleep(120)\nexcept KeyboardInterrupt:\n    raise SystemExit(130)")
             self.proc = subprocess.Popen([sys.executable, "-c", code])
             started.append(self)
 
@@ -280,3 +281,19 @@ def test_killed_worker_resumes(cli, reference):
     assert "[point_mass/mmpo] already finished" in p.stdout
     assert "[point_mass/ppo] resumed from checkpoint at iteration 2/4" in p.stdout
     _same_results(reference, d)
+
+
+def test_a_worker_accepts_sigint_when_started_with_it_ignored():
+    """A sweep started as `cmd &` by a shell without job control inherits SIGINT ignored; the worker
+    restores it, so the parent's SIGINT still stops it (exit 130 from KeyboardInterrupt)."""
+    import signal
+
+    code = ("import os, signal, time\nfrom experiments.worker_child import accept_interrupts\n"
+            "accept_interrupts()\ntry:\n    os.kill(os.getpid(), signal.SIGINT)\n    time.sleep(30)\n"
+            "except KeyboardInterrupt:\n    raise SystemExit(130)\nraise SystemExit(1)")
+    ignored = lambda: signal.signal(signal.SIGINT, signal.SIG_IGN)  # noqa: E731  (as `cmd &` starts it)
+    proc = subprocess.run([sys.executable, "-c", code], preexec_fn=ignored, timeout=60)
+    assert proc.returncode == 130
+    without = subprocess.run([sys.executable, "-c", code.replace("accept_interrupts()\n", "")],
+                             preexec_fn=ignored, timeout=60)
+    assert without.returncode == 1  # the ignored SIGINT is what the worker has to undo
