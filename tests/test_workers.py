@@ -289,7 +289,7 @@ def test_a_worker_accepts_sigint_when_started_with_it_ignored():
     import signal
 
     code = ("import os, signal, time\nfrom experiments.worker_child import accept_interrupts\n"
-            "accept_interrupts()\ntry:\n    os.kill(os.getpid(), signal.SIGINT)\n    time.sleep(30)\n"
+            "accept_interrupts()\ntry:\n    os.kill(os.getpid(), signal.SIGINT)\n    time.sleep(1)\n"
             "except KeyboardInterrupt:\n    raise SystemExit(130)\nraise SystemExit(1)")
     ignored = lambda: signal.signal(signal.SIGINT, signal.SIG_IGN)  # noqa: E731  (as `cmd &` starts it)
     proc = subprocess.run([sys.executable, "-c", code], preexec_fn=ignored, timeout=60)
