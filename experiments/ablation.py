@@ -36,7 +36,7 @@ from typing import Any
 
 import numpy as np
 
-from experiments import files, presets, report
+from experiments import curve_tables, files, presets, report
 from mmpo_jax import config, envs
 
 FACTORS = ("lr_decay", "kl_direction", "data", "mean_output", "integrator", "contacts")
@@ -76,7 +76,7 @@ def arms(data: dict[str, Any]) -> list[dict[str, Any]]:
                    "num_envs": static.get("num_envs"),
                    "scores": report._finite_seeds(g["sampled"][c], ok), "eps": hp.get("eps"),
                    "seeds": int(ok.sum())}
-            arm.update(report.kl_stats(g["metrics"], c, hp) if g["algo"] == "mmpo" and g["metrics"] else {})
+            arm.update(curve_tables.kl_stats(g["metrics"], c, hp) if g["algo"] == "mmpo" and g["metrics"] else {})
             out.append(arm)
     return out
 

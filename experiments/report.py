@@ -18,7 +18,9 @@ averaged); std is the population std over those seeds (ddof=0). Normalised score
 (score - random) / (best - random), best = the best configuration of the merged runs on that task,
 random = uniform random actions under the same protocol; averaged over tasks. Its uncertainty: a
 bootstrap over seeds (`bootstrap_normalized`: a 90% interval and the share of resamples in which a
-configuration is best), in summary.md and normalized.csv.
+configuration is best), in summary.md and normalized.csv. The tables read from the training curves
+(MMPO's KL per update, the policy entropy at the end, the training return averaged over all
+iterations) are experiments.curve_tables'.
 """
 
 from __future__ import annotations
@@ -45,6 +47,9 @@ from experiments.plots import (  # noqa: F401
     plot_metric,
     task_name,
 )
+from experiments.curve_tables import curves_markdown, kl_markdown, kl_stats  # noqa: F401
+from experiments.curve_tables import num as _num
+from experiments.curve_tables import pm as _pm
 from experiments.rundir import effective_static, load, load_run, merge, pool_seeds  # noqa: F401
 from mmpo_jax import config
 
@@ -241,49 +246,6 @@ def noninferiority_markdown(base, new, rows) -> str:
     return "\n".join(lines) + "\n"
 
 
-def kl_stats(metrics: dict[str, np.ndarray], c: int, hp: dict[str, Any]) -> dict[str, float]:
-    """KL per update in the direction the ramp bounds: the share of iterations (all seeds) with
-    KL <= 1.5 eps, its mean over the last 10% of iterations, and the share of minibatches with the ramp
-    active over the last 10%. metrics: [C, S, I] arrays."""
-    kl = metrics["kl_old_new" if hp.get("kl_direction", 0.0) > 0.5 else "kl"][c]  # [S, I]
-    tail = max(1, kl.shape[-1] // 10)
-    with np.errstate(invalid="ignore"):
-        return {"kl_within_1.5eps": float(np.mean(kl <= 1.5 * hp["eps"])),
-                "kl_last10": float(np.nanmean(kl[:, -tail:])),
-                "ramp_active_last10": float(np.nanmean(metrics["kl_ramp_active"][c][:, -tail:]))}
-
-
-def kl_markdown(data) -> list[str]:
-    """MMPO's KL per update against its bound (`kl_stats`), one row per configuration of the groups
-    loaded with curves; nothing for other algorithms or runs without metrics."""
-    rows = []
-    for g in data["groups"]:
-        if g["algo"] != "mmpo" or "kl" not in g["metrics"] or "kl_ramp_active" not in g["metrics"]:
-            continue
-        for c, (label, hp) in enumerate(zip(g["labels"], g["points"])):
-            st = kl_stats(g["metrics"], c, hp)
-            rows.append(f"| {task_name(g['task'])} | {label} | {st['kl_within_1.5eps']:.1%} | "
-                        f"{st['kl_last10']:.4f} | {st['ramp_active_last10']:.1%} |")
-    if not rows:
-        return []
-    return ["## MMPO's KL per update", "",
-            "KL in the direction the ramp bounds, all seeds: the share of iterations with KL <= 1.5 eps, its "
-            "mean over the last 10% of iterations, and the share of minibatches with the ramp active there.", "",
-            "| Task | configuration | KL <= 1.5 eps | KL, last 10% | ramp active, last 10% |",
-            "|---|---|---:|---:|---:|", *rows, ""]
-
-
-def _pm(m: float, s: float, bold: bool = False, digits: int = 2) -> str:
-    if not math.isfinite(m):
-        return "NaN"
-    t = f"{m:.{digits}f} ± {s:.{digits}f}"
-    return f"**{t}**" if bold else t
-
-
-def _num(x: float, digits: int = 3) -> str:
-    return f"{x:.{digits}f}" if math.isfinite(x) else "–"
-
-
 def summary_markdown(data, rows=None, boot=None) -> str:
     """summary.md; `rows` / `boot` (final_rows, bootstrap_normalized), when already computed."""
     rows = rows if rows is not None else final_rows(data)
@@ -354,6 +316,7 @@ def summary_markdown(data, rows=None, boot=None) -> str:
                       f"the thesis' {_num(agree['thesis'][0])} to {_num(agree['thesis'][1])}; "
                       f"{agree['inside']} of {agree['n']} inside the thesis' range.", ""]
     lines += kl_markdown(data)
+    lines += curves_markdown(data)
     bad = [r for r in rows if r["nan_seeds"]]
     lines += ["## Non-finite runs", ""]
     if bad:

@@ -9,7 +9,7 @@ import re
 import numpy as np
 import pytest
 
-from experiments import presets, report
+from experiments import curve_tables, presets, report
 from experiments.files import atomic_savez, atomic_write_json
 
 MMPO = "MMPO (eps=0.015)"
@@ -252,15 +252,44 @@ def test_kl_section_shares_of_iterations_within_the_bound(tmp_path):
     last-10% mean, the ramp's last-10% activity; absent without the ramp metric."""
     d = fake_run(str(tmp_path / "r"), ["hopper"], {"hopper": SAMPLED["hopper"]}, RANDOM, iters=10)
     data = report.load([d])
-    assert report.kl_markdown(data) == []  # fake_run records no kl_ramp_active
+    assert curve_tables.kl_markdown(data) == []  # fake_run records no kl_ramp_active
     g = data["groups"][0]
     kl = np.full((2, 3, 10), 0.01)
     kl[0, 0, :4] = 0.03  # eps 0.015: 4 of 30 iterations above 0.0225; eps 0.02 (bound 0.03): none
     kl[1, :, -1] = 0.02
     g["metrics"] = {"kl": kl, "kl_ramp_active": np.broadcast_to([[[0.0]], [[0.5]]], (2, 3, 10))}
-    rows = [r for r in report.kl_markdown(data) if r.startswith("| Hopper")]
+    rows = [r for r in curve_tables.kl_markdown(data) if r.startswith("| Hopper")]
     assert rows == [f"| Hopper-v2 | {MMPO} | 86.7% | 0.0100 | 0.0% |",
                     f"| Hopper-v2 | {ENT} | 100.0% | 0.0200 | 50.0% |"]
+
+
+def test_curve_tables_entropy_and_return_over_training(tmp_path):
+    """summary.md's curve tables: the entropy over the last 10% of iterations and the training return
+    averaged over the iterations with a finished episode, over the finite seeds only; the first
+    iteration's entropy beside the task; bold marks the best mean return per task."""
+    d = fake_run(str(tmp_path / "r"), ["hopper"], {"hopper": SAMPLED["hopper"]}, RANDOM, iters=10,
+                 nan={"hopper": [[False] * 3, [False, False, True]]})
+    data = report.load([d])
+    g = data["groups"][0]
+    ent = np.ones((2, 3, 10))
+    ent[:, :, 0] = 3.0
+    ent[1, :, -1] = [2.0, 4.0, 100.0]  # last 10% = the last iteration; seed 2 of ENT is NaN: left out
+    ret = np.full((2, 3, 10), np.nan)
+    ret[0, :, 5:] = [[1.0], [2.0], [3.0]]
+    ret[1, :, :] = 10.0
+    g["metrics"] = {"entropy": ent, "episode_return": ret}
+    st = curve_tables.curve_stats(g["metrics"], 1, ~np.asarray(g["nan"][1], bool))
+    assert st["entropy_first"] == (3.0, 0.0) and st["entropy_last10"] == (3.0, 1.0)
+    assert st["return_mean_over_training"] == (10.0, 0.0)
+    st0 = curve_tables.curve_stats(g["metrics"], 0, np.ones(3, bool))
+    assert st0["return_mean_over_training"] == pytest.approx((2.0, np.std([1.0, 2.0, 3.0])))
+    md = curve_tables.curves_markdown(data)
+    rows = [r for r in md if r.startswith("| Hopper")]
+    assert rows == ["| Hopper-v2 | 3.00 | 1.00 ± 0.00 | 3.00 ± 1.00 |",
+                    "| Hopper-v2 | 2.00 ± 0.82 | **10.00 ± 0.00** |"]
+    assert "## Policy entropy at the end of training" in md
+    assert "## Policy entropy at the end of training" in report.summary_markdown(data)
+    assert curve_tables.curves_markdown(report.load([d], curves=False)) == []
 
 
 def test_missing_files_exit_2(tmp_path, capsys):
