@@ -463,7 +463,8 @@ def _run_sweep(spec: SweepSpec, progress: Progress, t_start: float, place: Place
                 return 0
             merge_parts(spec, place, progress)
     except KeyboardInterrupt:
-        progress.say(f"interrupted; rerun the same command to resume from the last checkpoint in {spec.out}")
+        progress.say(f"interrupted after {time.perf_counter() - t_start:.1f} s; rerun the same command to resume "
+                     f"from the last checkpoint in {spec.out}")
         return 130
     except CheckpointError as e:
         progress.say("")

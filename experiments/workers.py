@@ -255,7 +255,8 @@ def run(spec: SweepSpec, count: int, environ=os.environ) -> int:
         print(f"error: piece {tag} failed ({_why(rc)}); rerun the same command to resume it from its "
               f"last checkpoint in {spec.out}{failure_advice(refused, how)}", file=sys.stderr)
     if interrupted:
-        progress.say(f"interrupted; rerun the same command to resume from the last checkpoints in {spec.out}")
+        progress.say(f"interrupted after {time.perf_counter() - t_start:.1f} s; rerun the same command to resume "
+                     f"from the last checkpoints in {spec.out}")
         return 130
     if failed:
         return 2 if any(rc == 2 for _, rc, _ in failed) else 1

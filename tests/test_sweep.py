@@ -4,6 +4,7 @@ resume after an interruption equal to an uninterrupted run, and NaN isolation of
 import json
 import math
 import os
+import re
 import shutil
 
 import numpy as np
@@ -166,6 +167,7 @@ def test_tiny_sweep_files_report_resume_and_nan(tmp_path, monkeypatch, capsys):
     monkeypatch.setenv("MMPO_SWEEP_STOP_AFTER_CHUNKS", "1")
     part, code = _run(tmp_path, "part", grid)
     assert code == 130
+    assert re.search(r"interrupted after \d+\.\d s; rerun the same command", capsys.readouterr().out)
     assert not os.path.exists(os.path.join(part, "metrics.npz"))
     monkeypatch.delenv("MMPO_SWEEP_STOP_AFTER_CHUNKS")
     part, code = _run(tmp_path, "part", grid)
