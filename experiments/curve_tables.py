@@ -114,6 +114,7 @@ def curves_markdown(data) -> list[str]:
 
 
 def pm(m: float, s: float, bold: bool = False, digits: int = 2) -> str:
+    """'mean ± std' at `digits` decimals, bold if asked; 'NaN' for a non-finite mean."""
     if not math.isfinite(m):
         return "NaN"
     t = f"{m:.{digits}f} ± {s:.{digits}f}"
@@ -121,4 +122,5 @@ def pm(m: float, s: float, bold: bool = False, digits: int = 2) -> str:
 
 
 def num(x: float, digits: int = 3) -> str:
+    """x at `digits` decimals; '–' for a non-finite value."""
     return f"{x:.{digits}f}" if math.isfinite(x) else "–"

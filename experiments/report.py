@@ -35,6 +35,9 @@ from typing import Any
 import numpy as np
 
 from experiments import files, rundir
+from experiments.curve_tables import curves_markdown, kl_markdown
+from experiments.curve_tables import num as _num
+from experiments.curve_tables import pm as _pm
 from experiments.plots import (  # noqa: F401
     PLOTS,
     _log_kl_axis,
@@ -47,9 +50,6 @@ from experiments.plots import (  # noqa: F401
     plot_metric,
     task_name,
 )
-from experiments.curve_tables import curves_markdown, kl_markdown, kl_stats  # noqa: F401
-from experiments.curve_tables import num as _num
-from experiments.curve_tables import pm as _pm
 from experiments.rundir import effective_static, load, load_run, merge, pool_seeds  # noqa: F401
 from mmpo_jax import config
 
