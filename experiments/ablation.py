@@ -14,7 +14,7 @@ sets) is pooled.
 
 Each run directory is a sweep of one task (`results/ablation/run.sh` makes them). An *arm* is one
 setting of the factors `lr_decay`, `kl_direction` (grid points of a sweep), `data`, `mean_output`,
-`integrator` and `contacts` (static keys of a sweep); a *cell* is one task x base configuration (MMPO eps=0.015, MMPO+Ent
+`integrator`, `contacts` and `action_space` (static keys of a sweep); a *cell* is one task x base configuration (MMPO eps=0.015, MMPO+Ent
 eps=0.02 beta=-0.003, f-PPO alpha=-1). For a factor with the default level a and the alternative b,
 each cell compares the sampled-action final returns of all seeds with b against all seeds with a, the
 other factors held at the given context, seeds pooled over the `pool` factors.
@@ -39,12 +39,12 @@ import numpy as np
 from experiments import curve_tables, files, presets, report
 from mmpo_jax import config, envs
 
-FACTORS = ("lr_decay", "kl_direction", "data", "mean_output", "integrator", "contacts")
+FACTORS = ("lr_decay", "kl_direction", "data", "mean_output", "integrator", "contacts", "action_space")
 LEVEL_NAMES = {"lr_decay": {0.0: "constant", 1.0: "linear"}, "kl_direction": {0.0: "new_old", 1.0: "old_new"}}
 MARGIN, LEVEL, RESAMPLES = 0.1, 0.9, 4000
 ALTERNATIVES = {"lr_decay": (0.0, 1.0), "kl_direction": (0.0, 1.0), "data": ("vecnormalize", "ppo1"),
                 "mean_output": ("linear", "tanh"), "integrator": ("euler", "rk4"),
-                "contacts": ("brax", "gym"), "num_envs": ()}
+                "contacts": ("brax", "gym"), "action_space": ("unit", "gym"), "num_envs": ()}
 # num_envs (`--factor num_envs` only): the library's width against the one other width among the arms;
 # the other comparisons pool over widths, as the runs of one analysis share one.
 RULE = ("Per task x configuration (a cell): d = mean(b) - mean(a) over all seeds of each level, divided by the "
@@ -73,6 +73,7 @@ def arms(data: dict[str, Any]) -> list[dict[str, Any]]:
                    "lr_decay": float(hp.get("lr_decay", 0.0)), "kl_direction": float(hp.get("kl_direction", 0.0)),
                    "data": static.get("data", "vecnormalize"), "mean_output": static.get("mean_output", "linear"),
                    "integrator": static.get("integrator", "euler"), "contacts": static.get("contacts", "brax"),
+                   "action_space": static.get("action_space", "unit"),
                    "num_envs": static.get("num_envs"),
                    "scores": report._finite_seeds(g["sampled"][c], ok), "eps": hp.get("eps"),
                    "seeds": int(ok.sum())}
@@ -252,7 +253,8 @@ def library_defaults() -> dict[str, Any]:
     every task not in envs.DEFAULT_INTEGRATOR (its per-task RK4 choices came from this comparison)."""
     hp, st = config.default_hparams("mmpo"), config.default_static("mmpo")
     return {"lr_decay": float(hp.lr_decay), "kl_direction": float(hp.kl_direction), "data": st.data,
-            "mean_output": st.mean_output, "integrator": envs.BASE_INTEGRATOR, "contacts": st.contacts}
+            "mean_output": st.mean_output, "integrator": envs.BASE_INTEGRATOR, "contacts": st.contacts,
+            "action_space": st.action_space}
 
 
 def analyse_factor(run_dirs: list[str], factor: str) -> dict[str, Any]:
@@ -307,7 +309,8 @@ def factor_readme(result: dict[str, Any]) -> str:
 
 def analyse(run_dirs: list[str]) -> dict[str, Any]:
     all_arms, data = _load(run_dirs)
-    base_ctx = {"data": "vecnormalize", "mean_output": "linear", "integrator": "euler", "contacts": "brax"}
+    base_ctx = {"data": "vecnormalize", "mean_output": "linear", "integrator": "euler", "contacts": "brax",
+                "action_space": "unit"}
     out = {"device": data["device"], "dirs": data["dirs"], "comparisons": []}
     mmpo_arms = [x for x in all_arms if x["algo"] == "mmpo"]
     fppo_arms = [x for x in all_arms if x["algo"] == "fppo"]
@@ -315,7 +318,8 @@ def analyse(run_dirs: list[str]) -> dict[str, Any]:
     sched_f = compare(fppo_arms, data["random"], "lr_decay", 0.0, 1.0, base_ctx)
     kl_held = compare(mmpo_arms, data["random"], "kl_direction", 0.0, 1.0, {**base_ctx, "lr_decay": sched["choice"]})
     # the decision: pooled over the data and mean_output arms too (more seeds where they ran)
-    kl = compare(mmpo_arms, data["random"], "kl_direction", 0.0, 1.0, {"lr_decay": sched["choice"], "contacts": "brax"})
+    kl = compare(mmpo_arms, data["random"], "kl_direction", 0.0, 1.0, {"lr_decay": sched["choice"], "contacts": "brax",
+                                                                              "action_space": "unit"})
     chosen = {"lr_decay": sched["choice"], "fppo_lr_decay": sched_f["choice"], "kl_direction": kl["choice"]}
     extra = []
     for f, a, b in (("data", "vecnormalize", "ppo1"), ("mean_output", "linear", "tanh"), ("integrator", "euler", "rk4")):
@@ -362,7 +366,7 @@ def readme(result: dict[str, Any]) -> str:
     ]
     defaults_arm = {"lr_decay": d["lr_decay"], "kl_direction": d["kl_direction"], "data": d["data"],
                     "mean_output": d["mean_output"], "integrator": d["integrator"],
-                    "contacts": d.get("contacts", "brax")}
+                    "contacts": d.get("contacts", "brax"), "action_space": d.get("action_space", "unit")}
     lines += thesis_markdown(all_arms, defaults_arm, result["random"])
     lines += ["## Comparisons", ""]
     for r in result["comparisons"]:

@@ -38,7 +38,7 @@ DATA_HANDLING = ("vecnormalize", "ppo1")
 # StaticConfig fields added after runs were first checkpointed, with the value those runs implicitly had.
 ADDED_FIELDS = {"action_bounds": "clip", "learner_unroll": 1, "solver_iterations": None, "activation": "relu",
                 "mean_output": "linear", "data": "vecnormalize", "value_clip": True,
-                "integrator": "euler", "contacts": "brax"}
+                "integrator": "euler", "contacts": "brax", "action_space": "unit"}
 
 
 def _key(kind: str, choices: tuple[str, ...] = ()):
@@ -98,6 +98,11 @@ class StaticConfig:
       contacts: which geoms collide (`envs.make`'s `contacts`): "brax" (brax's models) or "gym" (gym's
         -v2 XMLs: every body geom meets the floor on Hopper, Walker2d and HalfCheetah, Hopper's geoms
         also each other; the same model on the other tasks). Only "brax" for the toy task.
+      action_space: the units the policy acts in (`envs.make`'s `action_space`): "unit" ([-1, 1] per
+        actuator, mapped by the task onto the actuator's range) or "gym" (the actuators' own units, as
+        gym's -v2 action spaces: InvertedPendulum's [-3, 3], so the policy's initial std of 1 is a
+        third of the range rather than all of it; the other six tasks' ranges are [-1, 1]). Only
+        "unit" for the toy task.
     """
 
     algo: str = "mmpo"
@@ -128,6 +133,7 @@ class StaticConfig:
     value_clip: bool = _key("bool")(True)
     integrator: str = _key("choice", envs.INTEGRATORS)("euler")
     contacts: str = _key("choice", envs.CONTACTS)("brax")
+    action_space: str = _key("choice", envs.ACTION_SPACES)("unit")
 
     @property
     def obs_clip(self) -> float:
@@ -146,7 +152,7 @@ class StaticConfig:
 
     @property
     def clip_actions(self) -> bool:
-        """The env gets clip(a, -1, 1) (action_bounds "clip"), else the raw sample."""
+        """The env gets clip(a, -b, b), b its `action_bound` (action_bounds "clip"), else the raw sample."""
         return self.action_bounds == "clip"
 
     @property
@@ -316,6 +322,9 @@ def validate_static(cfg: StaticConfig) -> None:
     if cfg.contacts != "brax" and cfg.task in envs.TOY_NAMES:
         raise ConfigError(f"contacts={cfg.contacts!r} is not valid for task {cfg.task!r}, which has no "
                           f"physics contacts; valid choices: brax, or a task of {', '.join(envs.NAMES)}")
+    if cfg.action_space != "unit" and cfg.task in envs.TOY_NAMES:
+        raise ConfigError(f"action_space={cfg.action_space!r} is not valid for task {cfg.task!r}, which has no "
+                          f"actuators; valid choices: unit, or a task of {', '.join(envs.NAMES)}")
     if cfg.integrator != "euler" and cfg.task in envs.TOY_NAMES:
         raise ConfigError(f"integrator={cfg.integrator!r} is not valid for task {cfg.task!r}, which has no "
                           f"physics integrator; valid choices: euler, or a task of {', '.join(envs.NAMES)}")

@@ -47,6 +47,7 @@ from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 from flax import struct
 
 from mmpo_jax import quiet, small_linalg
@@ -110,6 +111,7 @@ class Env:
     observation_size: int
     action_size: int
     episode_length: int
+    action_bound: float = 1.0  # the policy's action range is [-bound, bound] per actuator (ACTION_SPACES)
 
     def _reset_inner(self, key):
         raise NotImplementedError
@@ -269,9 +271,11 @@ def _set_solver_options(brax_env, solver_iterations, ls_iterations, integrator="
 class BraxEnv(Env):
     """A brax PipelineEnv (MJX backend) with our own time limit and fresh-key auto-reset."""
 
-    def __init__(self, name, brax_env, episode_length, cholesky="jax", brax_solver_iterations=None):
+    def __init__(self, name, brax_env, episode_length, cholesky="jax", brax_solver_iterations=None,
+                 action_bound=1.0):
         self.name = name
         self.brax_env = brax_env
+        self.action_bound = float(action_bound)
         self.cholesky = cholesky
         self.brax_solver_iterations = brax_solver_iterations  # brax's opt.iterations before `make`'s cap
         self.episode_length = int(episode_length)
@@ -310,6 +314,8 @@ class BraxEnv(Env):
     def _step_inner(self, inner, action):
         # brax envs update `state.metrics` in place; copy so the caller's state is untouched.
         inner = inner.replace(metrics=dict(inner.metrics), info=dict(inner.info))
+        if self.action_bound != 1.0:  # action_space "gym": the actuators' units -> the task's [-1, 1]
+            action = action / self.action_bound
         with self._linalg():
             out = self.brax_env.step(inner, action)
         reward = jnp.asarray(out.reward, jnp.float32)
@@ -397,6 +403,14 @@ GYM_CONTACTS. On the other four tasks "gym" changes nothing: no geom of brax's m
 there, nor of gym's InvertedPendulum, Reacher and Swimmer XMLs (contype 0; Swimmer's collisions are
 predefined, with no pairs)."""
 
+ACTION_SPACES = ("unit", "gym")
+"""`make(name, action_space=...)`: the units of the action a policy sends. "unit": [-1, 1] per
+actuator, which the task maps onto the actuator's control range (brax's tasks: InvertedPendulum
+scales by 3 to its motor's [-3, 3]). "gym": the actuators' own units, as gym's -v2 action spaces
+(InvertedPendulum's is [-3, 3]); the env divides by the half-range before the task's step, and
+`Env.action_bound` is that half-range, so a clipped action is clip(a, -bound, bound). Every actuator
+of the other six tasks has the range [-1, 1], so there "gym" changes nothing."""
+
 GYM_CONTACTS = {"hopper": "self", "walker2d": "floor", "halfcheetah": "floor"}
 """The tasks whose contacts `contacts="gym"` changes: "floor" sets contype 1 on every geom of a body
 (gym's default geom: contype 1, conaffinity 0, so body geoms meet the floor alone); "self" also sets
@@ -466,7 +480,7 @@ def for_static(static) -> Env:
     DEFAULT_SOLVER_ITERATIONS or brax's)."""
     solver = "default" if static.solver_iterations is None else static.solver_iterations
     return make(static.task, episode_length=static.episode_length, solver_iterations=solver,
-                integrator=static.integrator, contacts=static.contacts)
+                integrator=static.integrator, contacts=static.contacts, action_space=static.action_space)
 
 
 def make(
@@ -477,6 +491,7 @@ def make(
     cholesky: str | None = None,
     integrator: str | None = None,
     contacts: str = "brax",
+    action_space: str = "unit",
     **options,
 ) -> Env:
     """Build a task by name (NAMES or TOY_NAMES).
@@ -496,6 +511,9 @@ def make(
       None: DEFAULT_INTEGRATOR's per-task choice (`resolve_integrator`). Only "euler" for the toy.
     contacts: which geoms collide, one of CONTACTS: "brax" (brax's models) or "gym" (gym's -v2 XMLs:
       every body geom meets the floor, Hopper's also each other; GYM_CONTACTS). Only "brax" for the toy.
+    action_space: the units of the actions `step` takes, one of ACTION_SPACES: "unit" ([-1, 1] per
+      actuator) or "gym" (the actuators' units; `action_bound` is their half-range). Only "unit"
+      for the toy.
     options: passed to the brax environment's constructor (e.g. reset_noise_scale) or to
       `PointMass` (speed, action_cost, terminate_distance).
     """
@@ -507,6 +525,8 @@ def make(
     cholesky = resolve_cholesky(name, cholesky)
     if contacts not in CONTACTS:
         raise ValueError(f"unknown contacts={contacts!r}; valid choices: {', '.join(CONTACTS)}")
+    if action_space not in ACTION_SPACES:
+        raise ValueError(f"unknown action_space={action_space!r}; valid choices: {', '.join(ACTION_SPACES)}")
     explicit_integrator = integrator is not None
     integrator = resolve_integrator(name, integrator)
     if solver_iterations == "default":
@@ -517,9 +537,10 @@ def make(
                          "(brax's value) or an integer >= 1")
     if name == "point_mass":
         if solver_iterations is not None or ls_iterations not in (None, DEFAULT_LS_ITERATIONS) \
-                or (explicit_integrator and integrator != "euler") or contacts != "brax":
+                or (explicit_integrator and integrator != "euler") or contacts != "brax" \
+                or action_space != "unit":
             raise ValueError("point_mass has no physics solver options (solver_iterations, ls_iterations, "
-                             "integrator, contacts)")
+                             "integrator, contacts) and no actuators (action_space)")
         return PointMass(episode_length=length, **options)
     if name == "swimmer":
         brax_env = _mjx_swimmer_class()(**options)
@@ -530,4 +551,14 @@ def make(
         brax_env = brax_envs.get_environment(name, backend="mjx", **options)
     _set_contacts(brax_env, name, contacts)
     brax_iterations = _set_solver_options(brax_env, solver_iterations, ls_iterations, integrator)
-    return BraxEnv(name, brax_env, length, cholesky, brax_iterations)
+    return BraxEnv(name, brax_env, length, cholesky, brax_iterations,
+                   _gym_action_bound(brax_env.sys) if action_space == "gym" else 1.0)
+
+
+def _gym_action_bound(sys) -> float:
+    """The actuators' common half control range (InvertedPendulum: 3); ranges centred on 0 and the
+    same for every actuator, as on all seven tasks, else ValueError."""
+    lo, hi = np.asarray(sys.actuator_ctrlrange, np.float64).T
+    if not (np.allclose(lo, -hi) and np.allclose(hi, hi[0])):
+        raise ValueError(f"action_space='gym' needs one control range [-b, b] for every actuator; got {lo}, {hi}")
+    return float(hi[0])

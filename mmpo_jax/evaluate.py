@@ -22,13 +22,13 @@ from mmpo_jax.networks import Networks, gaussian_sample, make_networks
 
 def run_episodes(env, act: Callable, key: jax.Array, num: int, clip_actions: bool = True) -> jax.Array:
     """Raw returns [num] of one episode per environment; act(obs [num, O], key) -> actions [num, A],
-    given to the env clipped to [-1, 1] (clip_actions) or raw (the simulator clamps them)."""
+    given to the env clipped to [-b, b], b = env.action_bound (clip_actions), or raw (the simulator clamps them)."""
     k_reset, k_act = jax.random.split(key)
     state = jax.vmap(env.reset)(jax.random.split(k_reset, num))
 
     def step(carry, k):
         s, total, alive = carry
-        s, res = jax.vmap(env.step)(s, env_action(act(s.obs, k), clip_actions))
+        s, res = jax.vmap(env.step)(s, env_action(act(s.obs, k), clip_actions, env.action_bound))
         total = total + jnp.where(alive, res.reward, 0.0)
         alive = alive & ~(res.terminated | res.truncated)
         return (s, total, alive), None
@@ -63,12 +63,14 @@ def make_evaluate(static: StaticConfig, env=None, nets: Networks | None = None) 
 
 
 def make_random_baseline(static: StaticConfig, env=None) -> Callable:
-    """random_return(key) -> mean raw return of `eval_episodes` uniform-random-action episodes."""
+    """random_return(key) -> mean raw return of `eval_episodes` episodes of actions uniform over the
+    action space, [-b, b] per actuator with b = env.action_bound."""
     env = env if env is not None else envs.for_static(static)
+    bound = env.action_bound
 
     def random_return(key: jax.Array) -> jax.Array:
         def act(obs, k):
-            return jax.random.uniform(k, (obs.shape[0], env.action_size), minval=-1.0, maxval=1.0)
+            return jax.random.uniform(k, (obs.shape[0], env.action_size), minval=-bound, maxval=bound)
 
         return jnp.mean(run_episodes(env, act, key, static.eval_episodes))
 

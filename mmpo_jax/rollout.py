@@ -24,7 +24,7 @@ class Transition(NamedTuple):
     """One step of N environments; stacked by the scan to [L, N, ...]."""
 
     obs: jax.Array            # [N, O] normalised observation the policy saw
-    action: jax.Array         # [N, A] raw sample (log-probs use it; the env got clip(a, -1, 1) or a)
+    action: jax.Array         # [N, A] raw sample (log-probs use it; the env got clip(a, -b, b) or a)
     log_prob: jax.Array       # [N] log pi_old(a|s)
     reward: jax.Array         # [N] raw environment reward
     scaled_reward: jax.Array  # [N] reward used for learning (scaled when static.scale_reward)
@@ -57,9 +57,10 @@ def _normalize(obs_rms: norm.RunningMeanStd, obs: jax.Array, enabled: bool, clip
     return norm.rms_normalize(obs_rms, obs, clip) if enabled else obs
 
 
-def env_action(action: jax.Array, clip_actions: bool) -> jax.Array:
-    """What the env gets for a policy sample [..., A]: clip(a, -1, 1), or the raw sample."""
-    return jnp.clip(action, -1.0, 1.0) if clip_actions else action
+def env_action(action: jax.Array, clip_actions: bool, bound: float = 1.0) -> jax.Array:
+    """What the env gets for a policy sample [..., A]: clip(a, -bound, bound), or the raw sample;
+    `bound` is the env's `action_bound` (1, or the actuators' half-range with action_space "gym")."""
+    return jnp.clip(action, -bound, bound) if clip_actions else action
 
 
 def make_step(env, nets: Networks, policy: PolicyParams, gamma: jax.Array, normalize_obs: bool = True,
@@ -67,8 +68,8 @@ def make_step(env, nets: Networks, policy: PolicyParams, gamma: jax.Array, norma
     """The rollout's scan body `step(collector, key) -> (collector, Transition [N])`: one step of the N
     environments under `policy` (`collect` scans it; the training loop scans it itself).
 
-    clip_actions: the env gets clip(a, -1, 1) (StaticConfig.action_bounds "clip"), else the raw
-    sample ("simulator": the simulator clamps the controls, the control cost sees the raw action).
+    clip_actions: the env gets clip(a, -b, b) with b = env.action_bound (StaticConfig.action_bounds
+    "clip"), else the raw sample ("simulator": the simulator clamps the controls, the control cost sees the raw action).
     obs_clip: the bound of normalised observations (StaticConfig.obs_clip: 10, or 5 with data="ppo1").
     """
     env_step = batched_step(env)  # one flat batch of environments under the caller's vmaps
@@ -78,7 +79,7 @@ def make_step(env, nets: Networks, policy: PolicyParams, gamma: jax.Array, norma
         obs = _normalize(obs_rms, c.env.obs, normalize_obs, obs_clip)
         mean, log_std = nets.policy(policy, obs)
         action = gaussian_sample(k, mean, log_std)
-        env_state, res = env_step(c.env, env_action(action, clip_actions))
+        env_state, res = env_step(c.env, env_action(action, clip_actions, env.action_bound))
         done = jnp.logical_or(res.terminated, res.truncated)
         if scale_reward:
             scaler, scaled = norm.reward_scaler_step(c.reward_scaler, res.reward, done, gamma)
