@@ -8,7 +8,7 @@ from experiments import ablation
 
 def arm(task, factor_levels, scores, base="MMPO (eps=0.015)"):
     levels = {"lr_decay": 0.0, "kl_direction": 0.0, "data": "vecnormalize", "mean_output": "linear", "integrator": "euler",
-              "contacts": "brax",
+              "contacts": "brax", "action_space": "unit",
               **factor_levels}
     return {"task": task, "algo": "mmpo", "base": base, "scores": np.asarray(scores, float), **levels}
 
@@ -64,6 +64,15 @@ def test_contacts_is_a_factor_of_its_own_and_held_at_brax_elsewhere():
     assert r["choice"] == "brax" and r["cells"][0]["n_a"] == 12 and r["cells"][0]["n_b"] == 12
     assert ablation.library_defaults()["contacts"] == "brax"
     assert ablation.ALTERNATIVES["contacts"] == ("brax", "gym")
+
+
+def test_action_space_is_a_factor_with_unit_as_the_library_default():
+    rng = np.random.default_rng(5)
+    arms = [arm("a", {"lr_decay": 1.0, "action_space": u}, rng.normal(100, 2, 24)) for u in ("unit", "gym")]
+    r = ablation.compare(arms, {"a": 0.0}, "action_space", "unit", "gym", {"lr_decay": 1.0})
+    assert r["choice"] == "unit" and r["cells"][0]["n_a"] == 24 and r["cells"][0]["n_b"] == 24
+    assert ablation.library_defaults()["action_space"] == "unit"
+    assert ablation.ALTERNATIVES["action_space"] == ("unit", "gym") and "action_space" in ablation.FACTORS
 
 
 def test_thesis_table_marks_tasks_without_a_thesis_number():
