@@ -8,8 +8,10 @@ Run directory:
   parts/<task>__<group>.npz, parts/random__<task>.json   finished pieces (a rerun skips them)
   metrics.npz, results.json, summary.md, summary.csv, normalized.csv, plots/*.png   (report.py)
 
-Test hook: MMPO_SWEEP_STOP_AFTER_CHUNKS=N acts like Ctrl-C right after the N-th checkpoint;
-N:kill instead kills the process (SIGKILL) there, as an out-of-memory kill would.
+Ctrl-C / SIGTERM: the chunk in flight is finished and checkpointed, then the sweep stops (exit 130);
+a second one stops at once (experiments/interrupts.py). Test hook: MMPO_SWEEP_STOP_AFTER_CHUNKS=N
+stops right after the N-th checkpoint; N:kill instead kills the process (SIGKILL) there, as an
+out-of-memory kill would.
 
 `run_sweep(spec, only=(task, group))` runs one piece and writes no report: the worker processes of
 experiments/workers.py run the pieces side by side, and their parent calls `finish` once.
@@ -23,14 +25,13 @@ import math
 import os
 import signal
 import sys
-import threading
 import time
 import warnings
 
 import jax
 import numpy as np
 
-from experiments import files, tensorboard
+from experiments import files, interrupts, tensorboard
 from experiments.spec import NON_IDENTITY, SweepSpec, UsageError, differences
 from mmpo_jax import api, config, sharding
 from mmpo_jax.checkpoint import Checkpointer, CheckpointError
@@ -264,6 +265,7 @@ def run_job(spec: SweepSpec, task: str, group, runs: range, ck_dir: str, progres
     where = _placement_words(runs, C * S, D, program.padded)
 
     def on_compile(n, compiled, seconds):
+        stop["request"].check()  # asked to stop while compiling: nothing computed yet to keep
         progress.say(f"[{tag}] compiled a chunk of {n} iterations for {C} config(s) x {S} seed(s) "
                      f"in {seconds:.1f} s{where}")
         split = sharding.check_split(compiled, program.sharding)
@@ -283,6 +285,7 @@ def run_job(spec: SweepSpec, task: str, group, runs: range, ck_dir: str, progres
             tb.write(c.metrics)
         _report_chunk(progress, tag, static, group, program.seeds, program.config_of, c.metrics, c.done,
                       c.total, t.run_s, t.run_iters, seen["nan"])
+        stop["request"].check()  # asked to stop while this chunk ran: it is checkpointed now
         stop["chunks"] += 1
         if stop["limit"] is not None and stop["chunks"] >= stop["limit"]:
             if stop.get("kill"):
@@ -371,10 +374,6 @@ def random_baseline(spec: SweepSpec, task: str) -> dict:
 
 # ------------------------------------------------------------------------------------ the sweep
 
-def _raise_interrupt(signum, frame):
-    raise KeyboardInterrupt(f"signal {signum}")
-
-
 def prepare_run_dir(spec: SweepSpec) -> bool:
     """Create the run directory and its config.json (kept when it exists); exit 2 when it cannot be
     written. Returns whether config.json is new: this invocation then computes every piece itself."""
@@ -404,13 +403,8 @@ def run_sweep(spec: SweepSpec, only: tuple[str, str] | None = None) -> int:
     fresh = prepare_run_dir(spec)
     if spec.tensorboard and only is None:
         progress.say(f"live curves: tensorboard --logdir {os.path.join(spec.out, tensorboard.SUBDIR)}")
-    main_thread = threading.current_thread() is threading.main_thread()
-    old_handler = signal.signal(signal.SIGTERM, _raise_interrupt) if main_thread else None  # kill = Ctrl-C
-    try:
-        return _run_sweep(spec, progress, t_start, place, only, fresh)
-    finally:
-        if main_thread:
-            signal.signal(signal.SIGTERM, old_handler)
+    with interrupts.deferred(interrupts.StopRequest(progress.say)) as request:
+        return _run_sweep(spec, progress, t_start, place, only, fresh, request)
 
 
 def _jobs(spec: SweepSpec):
@@ -432,10 +426,11 @@ def ensure_random_baseline(spec: SweepSpec, task: str, progress: Progress) -> No
 
 
 def _run_sweep(spec: SweepSpec, progress: Progress, t_start: float, place: Placement, only=None,
-               fresh: bool = False) -> int:
+               fresh: bool = False, request: interrupts.StopRequest | None = None) -> int:
     limit = os.environ.get(STOP_ENV)
+    request = request or interrupts.StopRequest(progress.say)
     stop = {"chunks": 0, "limit": int(limit.split(":")[0]) if limit else None,
-            "kill": bool(limit) and limit.endswith(":kill")}
+            "kill": bool(limit) and limit.endswith(":kill"), "request": request}
     if place.multi or len(place.devices) > 1:
         progress.say(f"process {place.process_index} of {place.process_count}: runs sharded over "
                      f"{len(place.devices)} {place.devices[0].platform} device(s)"
@@ -444,6 +439,7 @@ def _run_sweep(spec: SweepSpec, progress: Progress, t_start: float, place: Place
         for task in spec.tasks:
             if only is not None and task != only[0]:
                 continue
+            request.check()
             if place.process_index == 0 and (only is None or only[1] == spec.groups[0].name):
                 ensure_random_baseline(spec, task, progress)
             for group in spec.groups:
@@ -453,6 +449,7 @@ def _run_sweep(spec: SweepSpec, progress: Progress, t_start: float, place: Place
                 if os.path.exists(part_path):
                     progress.say(f"[{task}/{group.name}] already finished (parts/{os.path.basename(part_path)})")
                     continue
+                request.check()
                 _run_share(spec, task, group, part_path, place, progress, stop)
         if only is not None:
             return 0
@@ -461,7 +458,7 @@ def _run_sweep(spec: SweepSpec, progress: Progress, t_start: float, place: Place
                 progress.say(f"{place.host_name()}: this host's runs are done; process 0 merges the parts "
                              f"and writes the report in {spec.out}")
                 return 0
-            merge_parts(spec, place, progress)
+            merge_parts(spec, place, progress, check=request.check)
     except KeyboardInterrupt:
         progress.say(f"interrupted after {time.perf_counter() - t_start:.1f} s; rerun the same command to resume "
                      f"from the last checkpoint in {spec.out}")
@@ -518,10 +515,12 @@ def _run_share(spec, task, group, part_path, place: Placement, progress, stop) -
         files.atomic_savez(host_path, part)
 
 
-def merge_parts(spec: SweepSpec, place: Placement, progress: Progress, poll_s: float = 5.0) -> None:
+def merge_parts(spec: SweepSpec, place: Placement, progress: Progress, poll_s: float = 5.0,
+                check=lambda: None) -> None:
     """Process 0: wait until every host's part of every job exists, then merge each job's parts into
     parts/<task>__<group>.npz (what `rundir.assemble` reads). MMPO_SWEEP_MERGE_TIMEOUT=seconds gives up
-    (TimeoutError) instead of waiting for ever."""
+    (TimeoutError) instead of waiting for ever; `check` is called between polls (a stop request
+    raises there)."""
     timeout = float(os.environ.get(MERGE_TIMEOUT_ENV) or "inf")
     t0, told = time.perf_counter(), -math.inf
     while True:
@@ -550,3 +549,4 @@ def merge_parts(spec: SweepSpec, place: Placement, progress: Progress, poll_s: f
                          + ", ".join(os.path.relpath(p, spec.out) for p in missing[:4])
                          + (" ..." if len(missing) > 4 else ""))
         time.sleep(poll_s)
+        check()

@@ -31,7 +31,8 @@ def watch_parent(parent: int, poll_s: float = 0.5) -> threading.Thread:
 def accept_interrupts() -> None:
     """Let SIGINT raise KeyboardInterrupt here even where this process inherited it ignored: a shell
     without job control starts `cmd &` with SIGINT ignored, and its children inherit that, but the
-    parent stops its workers with SIGINT (each then ends at its last checkpoint)."""
+    parent stops its workers with SIGINT (each then checkpoints its chunk in flight and stops; the
+    sweep's own handler, experiments/interrupts.py, takes over SIGINT once the piece starts)."""
     signal.signal(signal.SIGINT, signal.default_int_handler)
 
 

@@ -35,7 +35,7 @@ import time
 
 from mmpo_jax import sharding
 
-from experiments import runner
+from experiments import interrupts, runner
 from experiments.spec import SweepSpec, UsageError
 from experiments.worker_child import PARENT_ENV
 
@@ -269,12 +269,12 @@ def run(spec: SweepSpec, count: int, environ=os.environ) -> int:
 def _schedule(spec, todo, count, env, console, environ) -> tuple[list[tuple[str, int, bool]], bool]:
     """Keep up to `count` workers running until `todo` is done; ([(failed piece, rc, whether its GPU
     backend was refused)], interrupted).
-    Ctrl-C or SIGTERM: SIGINT to every worker (each stops at its last checkpoint) and no new ones; a
-    second one: SIGKILL."""
+    Ctrl-C or SIGTERM: SIGINT to every worker (each finishes and checkpoints its chunk in flight,
+    then stops) and no new ones; a second one: SIGKILL."""
     stop_hook = _piece_stop(environ)
     pending, running, failed, signals = list(todo), [], [], 0
     main_thread = threading.current_thread() is threading.main_thread()
-    old = signal.signal(signal.SIGTERM, runner._raise_interrupt) if main_thread else None
+    old = signal.signal(signal.SIGTERM, interrupts.raise_interrupt) if main_thread else None
     try:
         while pending or running:
             try:

@@ -6,12 +6,14 @@ import math
 import os
 import re
 import shutil
+import signal
 
 import numpy as np
 import pytest
 
 from experiments import presets, report, sweep
 from experiments.files import load_npz
+from mmpo_jax.checkpoint import Checkpointer
 from tests import toy
 
 # orbax's background threads may outlive a closed asyncio loop at interpreter exit; harmless
@@ -163,13 +165,26 @@ def test_tiny_sweep_files_report_resume_and_nan(tmp_path, monkeypatch, capsys):
     assert open(os.path.join(full, "summary.md")).read() == md
     assert os.path.exists(os.path.join(full, "plots/returns.png"))
 
-    # interrupted after the first checkpoint (chunk of 2 iterations), then the same command again
-    monkeypatch.setenv("MMPO_SWEEP_STOP_AFTER_CHUNKS", "1")
+    # a real SIGTERM while the first chunk (2 iterations) is in flight, i.e. after XLA returned it and
+    # before its checkpoint is written: that chunk is checkpointed, then the sweep stops; the same
+    # command again resumes from it
+    save = Checkpointer.save
+    sent = []
+
+    def save_after_sigterm(self, *args, **kwargs):
+        if not sent:
+            sent.append(signal.SIGTERM)
+            os.kill(os.getpid(), signal.SIGTERM)
+        return save(self, *args, **kwargs)
+
+    monkeypatch.setattr(Checkpointer, "save", save_after_sigterm)
     part, code = _run(tmp_path, "part", grid)
-    assert code == 130
-    assert re.search(r"interrupted after \d+\.\d s; rerun the same command", capsys.readouterr().out)
+    assert code == 130 and sent
+    out = capsys.readouterr().out
+    assert "SIGTERM: stopping once the chunk in flight is checkpointed" in out
+    assert re.search(r"interrupted after \d+\.\d s; rerun the same command", out)
     assert not os.path.exists(os.path.join(part, "metrics.npz"))
-    monkeypatch.delenv("MMPO_SWEEP_STOP_AFTER_CHUNKS")
+    monkeypatch.setattr(Checkpointer, "save", save)
     part, code = _run(tmp_path, "part", grid)
     assert code == 0
     assert "resumed from checkpoint at iteration 2/4" in capsys.readouterr().out
