@@ -2,10 +2,13 @@
 actuator, which the task maps onto the actuator's range) against "gym" (the actuators' own units,
 as gym's -v2 action spaces; only InvertedPendulum's range, [-3, 3], is not [-1, 1])."""
 
+import copy
+
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from flax import struct
 
 from mmpo_jax import envs, evaluate, rollout
 from mmpo_jax.config import ConfigError, StaticConfig, validate_static
@@ -76,21 +79,45 @@ def test_action_space_validated_and_refused_for_the_toy():
     assert StaticConfig(action_space="gym").identity()["action_space"] == "gym"
 
 
+@struct.dataclass
+class _Inner:
+    """Stands in for brax's State in `_step_inner`: the fields it reads and replaces."""
+    obs: jax.Array
+    reward: jax.Array
+    done: jax.Array
+    metrics: dict
+    info: dict
+
+
+class _RecordingBrax:
+    """Stands in for brax's env: records the action that would reach the physics."""
+
+    def __init__(self):
+        self.actions = []
+
+    def step(self, inner, action):
+        self.actions.append(np.asarray(action))
+        return inner
+
+
 @pytest.mark.slow
 @pytest.mark.xdist_group("mjx-inverted_pendulum")
 def test_inverted_pendulum_in_motor_units_is_the_unit_task_at_a_third(mjx):
-    """InvertedPendulum with action_space "gym": action_bound 3 (its motor's [-3, 3]), and stepping it
-    with a gives the unit task stepped with a / 3, to float rounding, over 200 steps of 4 envs
-    (conftest's compiled rollouts; the unit one's shapes are tests/test_envs.py's)."""
+    """InvertedPendulum with action_space "gym": action_bound 3 (its motor's ctrlrange [-3, 3]), and a
+    step with action a hands brax's task (which maps [-1, 1] onto the motor) a / 3; the unit env
+    hands it a unchanged. Nothing else in the step differs (brax's env is replaced by a recorder, so
+    nothing compiles)."""
     gym_env = mjx.env("inverted_pendulum", episode_length=20, action_space="gym")
-    assert gym_env.action_bound == 3.0 and mjx.env("inverted_pendulum", episode_length=20).action_bound == 1.0
-    keys = jax.random.split(jax.random.PRNGKey(0), 4)
-    a = np.random.default_rng(0).uniform(-3, 3, (200, 4, 1)).astype(np.float32)
-    gym = mjx.rollout("inverted_pendulum", keys, a, episode_length=20, action_space="gym")
-    unit = mjx.rollout("inverted_pendulum", keys, a / np.float32(3.0), episode_length=20)
-    for field in ("q", "obs", "reward"):  # XLA may fold the / 3 into brax's * 3: rounding apart
-        np.testing.assert_allclose(getattr(gym, field), getattr(unit, field), rtol=1e-5, atol=1e-5, err_msg=field)
-    for field in ("terminated", "truncated"):
-        np.testing.assert_array_equal(getattr(gym, field), getattr(unit, field), err_msg=field)
+    unit_env = mjx.env("inverted_pendulum", episode_length=20)
+    assert gym_env.action_bound == 3.0 and unit_env.action_bound == 1.0
+    inner = _Inner(obs=jnp.zeros(4), reward=jnp.zeros(()), done=jnp.zeros(()), metrics={}, info={})
+    a = jnp.array([-3.0, 1.5, 2.4])
+    for env, expect in ((gym_env, np.asarray(a) / 3.0), (unit_env, np.asarray(a))):
+        env = copy.copy(env)
+        env.brax_env = _RecordingBrax()
+        out, obs, reward, done = env._step_inner(inner, a)
+        np.testing.assert_allclose(env.brax_env.actions[0], expect, rtol=1e-6)
+        np.testing.assert_array_equal(obs, inner.obs)
+        assert float(reward) == 0.0 and not bool(done)
     static = StaticConfig(task="inverted_pendulum", action_space="gym", episode_length=20)
     assert envs.for_static(static).action_bound == 3.0
