@@ -178,7 +178,7 @@ def bootstrap_normalized(data, resamples: int = 2000, seed: int = 0, level: floa
 def noninferiority_rows(base, new, margin: float = 0.1, level: float = 0.95, resamples: int = 10000,
                         seed: int = 0) -> list[dict[str, Any]]:
     """Is `new` no worse than `base`? Per task x configuration label found in both (e.g. the same preset
-    with 8 vs 16 environments per run; issue 6 target 4).
+    with 8 vs 16 environments per run).
 
     d = mean(new) - mean(base) over each side's finite seeds (sampled-action final return). Its
     one-sided lower bound `lo` is the (1 - level) quantile of d over `resamples` bootstraps that

@@ -1,4 +1,4 @@
-"""mmpo_jax.sharding and the sharded sweep (issue 8).
+"""mmpo_jax.sharding and the sharded sweep.
 
 Pure pieces (padding, host split, merge of host parts, distributed=auto detection, CLI keys) are
 tested here on the default single CPU device. The sharded sweeps need several devices, and
