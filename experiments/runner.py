@@ -242,7 +242,8 @@ def run_job(spec: SweepSpec, task: str, group, runs: range, ck_dir: str, progres
         return jax.tree.map(lambda x: x.reshape(lead + x.shape[1:]), api.to_host(program, tree))
 
     meta = {"task": task, "group": group.name, "algo": group.algo, "static": static.identity(),
-            "points": files.jsonable(group.points), "seeds": spec.seeds, **env_identity(program.trainer.env)}
+            "points": files.jsonable([config.point_identity(p) for p in group.points]), "seeds": spec.seeds,
+            **env_identity(program.trainer.env)}
     if r != C * S:
         meta["runs"] = [runs.start, runs.stop]
     ck = Checkpointer(ck_dir, metadata=meta)

@@ -67,8 +67,9 @@ class SweepSpec:
 
 
 def hp_to_json(p: dict[str, Any]) -> dict[str, Any]:
-    """A grid point for JSON: beta=+inf (no entropy term) as null."""
-    return {k: (None if (isinstance(v, float) and math.isinf(v)) else v) for k, v in p.items()}
+    """A grid point for JSON: beta=+inf (no entropy term) as null; hyperparameters added later are
+    left out at the value earlier runs had (`config.point_identity`)."""
+    return {k: (None if (isinstance(v, float) and math.isinf(v)) else v) for k, v in config.point_identity(p).items()}
 
 
 def hp_from_json(p: dict[str, Any]) -> dict[str, Any]:

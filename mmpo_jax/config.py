@@ -197,6 +197,10 @@ class Hyperparams:
       linearly to 0 at the end of training (OpenAI baselines ppo1's `schedule='linear'`).
     kl_direction: the direction of MMPO's KL ramp (Eq. 3.7), a 0/1 selector: 0 = KL(pi_theta || pi_old)
       as the thesis writes it, 1 = KL(pi_old || pi_theta) as its code base computed it.
+    ramp_idle: what MMPO's ramp Adams (KL and entropy) do on a minibatch where their ramp is inactive,
+      a 0/1 selector: 0 = "step", Adam steps on the zero gradient, so the momentum of earlier active
+      steps keeps moving the parameters; 1 = "skip", the ramp's Adam and the parameters stay as they
+      were, so the ramp moves nothing while its constraint holds (Sec. 3.2.1's two cases).
     """
 
     eps: Any = 0.015
@@ -216,6 +220,7 @@ class Hyperparams:
     max_grad_norm: Any = 0.5
     lr_decay: Any = 0.0
     kl_direction: Any = 0.0
+    ramp_idle: Any = 0.0
 
     def to_dict(self) -> dict[str, float]:
         return {f.name: float(getattr(self, f.name)) for f in dataclasses.fields(self)}
@@ -360,10 +365,20 @@ _HP_RANGES: dict[str, tuple[Any, str]] = {
     "max_grad_norm": (lambda v: 0 < v, "max_grad_norm > 0 (inf: no clipping)"),
     "lr_decay": (lambda v: 0 <= v <= 1, "0 <= lr_decay <= 1 (0: constant, 1: linear to 0)"),
     "kl_direction": (lambda v: v in (0.0, 1.0), "kl_direction = new_old (0) or old_new (1)"),
+    "ramp_idle": (lambda v: v in (0.0, 1.0), "ramp_idle = step (0) or skip (1)"),
 }
 
 # Traced 0/1 selectors: the names the CLI and the labels use for their values 0 and 1.
-SELECTORS: dict[str, tuple[str, str]] = {"kl_direction": ("new_old", "old_new")}
+SELECTORS: dict[str, tuple[str, str]] = {"kl_direction": ("new_old", "old_new"), "ramp_idle": ("step", "skip")}
+
+# Hyperparameters added after runs were made without them, with the value those runs had: a grid
+# point's identity (config.json, checkpoints) leaves them out at that value, so those runs resume.
+ADDED_HPARAMS = {"ramp_idle": 0.0}
+
+
+def point_identity(point: dict[str, Any]) -> dict[str, Any]:
+    """A grid point without the `ADDED_HPARAMS` that hold the value earlier runs had."""
+    return {k: v for k, v in point.items() if not (k in ADDED_HPARAMS and v == ADDED_HPARAMS[k])}
 
 
 def validate_hparam(name: str, value: float) -> None:

@@ -9,9 +9,13 @@ times the schedule's factor 1 - lr_decay * progress, `base.scheduled`):
   3. log_std <- Adam_Ent descending L_Ent = max(mean[H(pi_theta) - H(pi_old)] - beta, 0)
      (Sec. 3.2.2; beta = +inf switches it off: zero gradient, so Adam_Ent never moves).
   4. phi <- Adam_V descending mean[(V_phi(s_t) - R_t)^2]                            (Eq. 3.8)
-Advantages are normalised per minibatch (per batch with `data="ppo1"`). A ramp's gradient is exactly 0 while its constraint holds;
-note that Adam_KL / Adam_Ent still apply their decaying first moment after an active step, as any
-Adam does on a zero gradient — this is the thesis' design of separate optimizers.
+Advantages are normalised per minibatch (per batch with `data="ppo1"`). A ramp's gradient is exactly 0
+while its constraint holds. With `ramp_idle=0` ("step", the default) Adam_KL / Adam_Ent still step on
+that zero gradient, as any Adam run every minibatch does: the decaying first moment of an active step
+keeps moving the parameters over the following minibatches (late in training, one active step among
+idle ones moves them by about ten times that step in all). With `ramp_idle=1` ("skip") an
+inactive ramp's Adam and the parameters it updates stay as they were, so a ramp moves nothing while
+its constraint holds, as Sec. 3.2.1 describes the two cases.
 """
 
 from __future__ import annotations
@@ -28,9 +32,20 @@ from mmpo_jax.networks import Networks, gaussian_log_prob
 
 # The hyperparameters MMPO and MMPO+Ent read (the CLI rejects the others) and the defaults that
 # differ from `config.StaticConfig` / `config.Hyperparams` (Table A.1).
-HPARAMS = ("eps", "beta", "lr", "lr_value", "lr_decay", "kl_direction", "gamma", "lam")
+HPARAMS = ("eps", "beta", "lr", "lr_value", "lr_decay", "kl_direction", "ramp_idle", "gamma", "lam")
 STATIC_DEFAULTS = dict(steps_per_iter=2048, epochs=10, minibatch_size=64)
-HPARAM_DEFAULTS = dict(lr=3e-4, lr_value=3e-4, gamma=0.99, lam=0.95, lr_decay=1.0, kl_direction=0.0)
+HPARAM_DEFAULTS = dict(lr=3e-4, lr_value=3e-4, gamma=0.99, lam=0.95, lr_decay=1.0, kl_direction=0.0,
+                       ramp_idle=0.0)
+
+
+def ramp_step(params, grads, opt_state, lr, active, ramp_idle):
+    """One ramp Adam's step (Algorithm 1's KL or entropy step): `base.adam_step`, or, where the ramp is
+    inactive and `ramp_idle` is 1 ("skip"), the parameters and the Adam state unchanged. Traced:
+    `active` a bool scalar, `ramp_idle` a 0/1 float; with ramp_idle 0 the step is adam_step's exactly."""
+    new_params, new_state = base.adam_step(params, grads, opt_state, lr)
+    hold = jnp.logical_and(ramp_idle > 0.5, jnp.logical_not(active))
+    keep = lambda old, new: jax.tree.map(lambda o, n: jnp.where(hold, o, n), old, new)  # noqa: E731
+    return keep(params, new_params), keep(opt_state, new_state)
 
 
 class MMPOOpt(NamedTuple):
@@ -68,11 +83,11 @@ def make(static, nets: Networks) -> base.Algorithm:
         (neg_j, _), g_j = jax.value_and_grad(neg_surrogate, has_aux=True)(state.policy)
         p1, opt_j = base.adam_step(state.policy, g_j, state.opt.j, hp.lr)
         (l_kl, kl_info), g_kl = jax.value_and_grad(kl_loss, has_aux=True)(p1 if sequential else state.policy)
-        p2, opt_kl = base.adam_step(p1, g_kl, state.opt.kl, hp.lr)
+        p2, opt_kl = ramp_step(p1, g_kl, state.opt.kl, hp.lr, kl_info.active, hp.ramp_idle)
 
         ent_fn = lambda ls: losses.mmpo_entropy_loss(ls, mb.log_std_old, hp.beta)  # noqa: E731
         (l_ent, ent_info), g_ent = jax.value_and_grad(ent_fn, has_aux=True)(p2.log_std)
-        log_std, opt_ent = base.adam_step(p2.log_std, g_ent, state.opt.ent, hp.lr)
+        log_std, opt_ent = ramp_step(p2.log_std, g_ent, state.opt.ent, hp.lr, ent_info.active, hp.ramp_idle)
 
         v_fn = lambda v: losses.value_loss(nets.value(v, mb.obs), mb.returns)  # noqa: E731
         (l_v, _), g_v = jax.value_and_grad(v_fn, has_aux=True)(state.value)

@@ -2,7 +2,7 @@
 # The runs behind results/ablation/README.md: one sweep process per task on one GPU, sharing the card
 # through MPS where nvidia-cuda-mps-control exists. Rerunning the same command resumes every unfinished
 # sweep from its last checkpoint.
-#   bash results/ablation/run.sh RUNS_DIR [SECONDS] [TASKS] [grid|variants|integrator|integrator_ab|num_envs]
+#   bash results/ablation/run.sh RUNS_DIR [SECONDS] [TASKS] [grid|variants|integrator|integrator_ab|num_envs|ramp_idle]
 # grid (default): Table 3.4's two configurations x lr_decay 0,1 x kl_direction new_old,old_new on TASKS
 #   (default all seven), and f-PPO x lr_decay 0,1 on $FPPO_TASKS;
 # variants: data=ppo1 and mean_output=tanh at lr_decay=1 x both KL directions on TASKS (the README used
@@ -13,7 +13,9 @@
 # integrator_ab: both integrators in one sweep per task (two groups) at NUM_ENVS, where no Euler arm
 #   of that width exists (e.g. NUM_ENVS=16 ... hopper,walker2d,swimmer integrator_ab);
 # num_envs: Table 3.4's configurations at 16 and $WIDE (default 64) envs per run, one sweep per task
-#   (then: experiments.ablation RUNS/*/ --factor num_envs).
+#   (then: experiments.ablation RUNS/*/ --factor num_envs);
+# ramp_idle: MMPO (eps=0.015) with ramp_idle=step,skip, both in one program per task, at NUM_ENVS
+#   (then: experiments.ablation RUNS/*/ --factor ramp_idle).
 # SECONDS: wall limit per process (default 3600). Then: python -m experiments.ablation RUNS_DIR/*/ --out DIR
 set -u
 runs=${1:?RUNS_DIR}; limit=${2:-3600}
@@ -38,7 +40,9 @@ case $mode in
     for t in ${tasks//,/ }; do jobs+=("mmpo-$t-integrator-ab|preset=table3.4 env=$t lr_decay=1 integrator=euler,rk4"); done;;
   num_envs)
     for t in ${tasks//,/ }; do jobs+=("mmpo-$t-num-envs|preset=table3.4 env=$t num_envs=16,${WIDE:-64}"); done;;
-  *) echo "mode $mode: valid choices: grid, variants, integrator, integrator_ab, num_envs" >&2; exit 2;;
+  ramp_idle)
+    for t in ${tasks//,/ }; do jobs+=("mmpo-$t-ramp-idle|algo=mmpo env=$t eps=0.015 ramp_idle=step,skip"); done;;
+  *) echo "mode $mode: valid choices: grid, variants, integrator, integrator_ab, num_envs, ramp_idle" >&2; exit 2;;
 esac
 mkdir -p "$runs"
 export XLA_PYTHON_CLIENT_MEM_FRACTION=$(python3 -c "print(f'{0.9 / ${#jobs[@]}:.3f}')")
