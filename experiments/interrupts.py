@@ -47,11 +47,14 @@ class StopRequest:
 @contextlib.contextmanager
 def deferred(request: StopRequest) -> Iterator[StopRequest]:
     """SIGINT and SIGTERM go to `request.handler` inside the block (main thread only: elsewhere
-    Python delivers no signals, and the block leaves the handlers alone); the old handlers after."""
+    Python delivers no signals, and the block leaves the handlers alone); the old handlers after. A
+    signal this process ignores stays ignored (a shell without job control starts `cmd &` with SIGINT
+    ignored, so that a Ctrl-C meant for the foreground does not stop it)."""
     if threading.current_thread() is not threading.main_thread():
         yield request
         return
-    old = {s: signal.signal(s, request.handler) for s in (signal.SIGINT, signal.SIGTERM)}
+    wanted = [s for s in (signal.SIGINT, signal.SIGTERM) if signal.getsignal(s) is not signal.SIG_IGN]
+    old = {s: signal.signal(s, request.handler) for s in wanted}
     try:
         yield request
     finally:

@@ -29,3 +29,15 @@ def test_deferred_installs_and_restores_handlers():
         signal.raise_signal(signal.SIGINT)  # delivered to the request: no KeyboardInterrupt here
         assert req.reason == "SIGINT"
     assert {s: signal.getsignal(s) for s in before} == before
+
+
+def test_an_ignored_signal_stays_ignored():
+    old = signal.signal(signal.SIGINT, signal.SIG_IGN)
+    try:
+        req = interrupts.StopRequest(lambda _: None)
+        with interrupts.deferred(req):
+            assert signal.getsignal(signal.SIGINT) is signal.SIG_IGN
+            assert signal.getsignal(signal.SIGTERM) == req.handler
+        assert signal.getsignal(signal.SIGINT) is signal.SIG_IGN
+    finally:
+        signal.signal(signal.SIGINT, old)
