@@ -52,6 +52,27 @@ def pieces(spec: SweepSpec) -> list[tuple[str, str]]:
     return [(task, group.name) for task in spec.tasks for group in spec.groups]
 
 
+# Training seconds per piece relative to Reacher's, for ordering only: the plain `preset=table3.4` on
+# one H100 (benchmarks/nvidia-h100-2026-12-24-table3_4-one-command/: seven pieces of 12 runs x 16 envs
+# sharing the card; HalfCheetah and Walker2d from their rates when the run was stopped).
+TASK_WEIGHT = {"reacher": 1.0, "inverted_pendulum": 1.6, "swimmer": 2.4, "inverted_double_pendulum": 2.5,
+               "hopper": 3.4, "walker2d": 6.7, "halfcheetah": 8.3}
+
+
+def longest_first(spec: SweepSpec, todo: list[tuple[str, str]]) -> list[tuple[str, str]]:
+    """`todo` in the order the workers start the pieces: the longest first (task weight x sequential
+    env steps per run, total_steps / num_envs), ties in sweep order, so that with fewer workers than
+    pieces the long pieces do not start last (fig3.6: 21 pieces, 8 workers)."""
+    groups = {g.name: g for g in spec.groups}
+
+    def cost(piece):
+        task, group = piece
+        st = spec.static_config(groups[group], task)
+        return TASK_WEIGHT.get(task, 0.1) * st.total_steps / st.num_envs
+
+    return sorted(todo, key=lambda piece: -cost(piece))  # sorted is stable: ties keep their order
+
+
 def gpu_count(environ=os.environ) -> int:
     """GPUs JAX would use, found without starting a JAX backend (which would take GPU memory from
     the workers): 0 when JAX_PLATFORMS excludes CUDA or no JAX CUDA plugin is installed, else the
@@ -237,6 +258,7 @@ def run(spec: SweepSpec, count: int, environ=os.environ) -> int:
             progress.say(f"[{task}/{group}] already finished (parts/{task}__{group}.npz)")
         else:
             todo.append((task, group))
+    todo = longest_first(spec, todo)
     gpu = gpu_count(environ) > 0
     count = min(count, len(todo)) or 1
     mps, root, how = _start_mps(gpu, count, environ) if todo else (None, None, "")

@@ -77,6 +77,21 @@ def test_resolve_counts(monkeypatch):
     assert workers.resolve(spec, {"JAX_COORDINATOR_ADDRESS": "h:1"}) == 1
 
 
+def test_the_longest_pieces_start_first():
+    """fig3.6's 21 pieces: HalfCheetah's and Walker2d's start first, Reacher's last; pieces of one
+    task keep the sweep's group order; the sequential steps per run (total_steps / num_envs) count."""
+    spec = sweep.parse(["preset=fig3.6", "out=/tmp/unused-dir"])
+    order = workers.longest_first(spec, workers.pieces(spec))
+    assert sorted(order) == sorted(workers.pieces(spec))
+    assert [t for t, _ in order[:6]] == ["halfcheetah"] * 3 + ["walker2d"] * 3
+    assert [t for t, _ in order[-3:]] == ["reacher"] * 3
+    assert [g for t, g in order if t == "hopper"] == [g.name for g in spec.groups]
+    wide = sweep.parse(["env=reacher,halfcheetah", "num_envs=16,1", "out=/tmp/unused-dir"])
+    task, group = workers.longest_first(wide, workers.pieces(wide))[0]
+    num_envs = {g.name: g.static.get("num_envs") for g in wide.groups}
+    assert task == "halfcheetah" and num_envs[group] == 1  # 1e6 sequential steps per run, not 62,500
+
+
 def test_child_env_shares_the_gpu_memory():
     env = workers.child_env(4, True, {"CUDA_MPS_PIPE_DIRECTORY": "/tmp/p"}, {workers.PIECE_STOP_ENV: "a/b=1"})
     assert env[workers.MEM_FRACTION_ENV] == "0.225" and env["CUDA_MPS_PIPE_DIRECTORY"] == "/tmp/p"
