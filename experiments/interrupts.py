@@ -28,14 +28,11 @@ class StopRequest:
         self.reason: str | None = None
         self._say = say
 
-    def ask(self, reason: str) -> None:
-        self.reason = reason
-
     def handler(self, signum, frame) -> None:
         name = signal.Signals(signum).name
         if self.reason is not None:
             raise KeyboardInterrupt(f"{name} again")
-        self.ask(name)
+        self.reason = name
         self._say(f"{name}: stopping once the chunk in flight is checkpointed ({name} again stops at once "
                   f"and loses it)")
 

@@ -426,10 +426,9 @@ def ensure_random_baseline(spec: SweepSpec, task: str, progress: Progress) -> No
                  f"{len(spec.seeds)} seeds, {time.perf_counter() - t0:.1f} s with compile)")
 
 
-def _run_sweep(spec: SweepSpec, progress: Progress, t_start: float, place: Placement, only=None,
-               fresh: bool = False, request: interrupts.StopRequest | None = None) -> int:
+def _run_sweep(spec: SweepSpec, progress: Progress, t_start: float, place: Placement, only,
+               fresh: bool, request: interrupts.StopRequest) -> int:
     limit = os.environ.get(STOP_ENV)
-    request = request or interrupts.StopRequest(progress.say)
     stop = {"chunks": 0, "limit": int(limit.split(":")[0]) if limit else None,
             "kill": bool(limit) and limit.endswith(":kill"), "request": request}
     if place.multi or len(place.devices) > 1:

@@ -3,14 +3,14 @@ raw sample; the simulator clamps the controls, the control cost sees the raw act
 
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from mmpo_jax import envs, rollout
+from mmpo_jax import envs
 from mmpo_jax.config import ConfigError, StaticConfig, validate_static
-from mmpo_jax.networks import make_networks
 from mmpo_jax.train import make_trainer
+
+from tests.toy import noisy_collect
 
 
 @pytest.mark.slow
@@ -44,13 +44,7 @@ def test_reacher_raw_action_same_physics_costlier_reward(mjx):
 @pytest.mark.parametrize("clip", [True, False])
 def test_collect_passes_raw_or_clipped_actions(clip):
     """point_mass clamps its motion like a ctrllimited actuator; its action cost sees what the env got."""
-    env = envs.make("point_mass")
-    nets = make_networks(2, 2)
-    policy, _ = nets.init(jax.random.PRNGKey(0))
-    policy = policy.replace(log_std=jnp.full((2,), 1.5))  # std 4.5: most samples leave [-1, 1]
-    col = rollout.init_collector(env, jax.random.PRNGKey(1), 8)
-    _, tr = rollout.collect(env, nets, policy, col, jax.random.PRNGKey(2), jnp.float32(0.99), 5,
-                            normalize_obs=False, scale_reward=False, clip_actions=clip)
+    tr = noisy_collect(envs.make("point_mass"), clip_actions=clip)  # std 4.5: most samples leave [-1, 1]
     a = np.asarray(tr.action)
     assert np.mean(np.abs(a) > 1) > 0.5
     seen = np.clip(a, -1, 1) if clip else a

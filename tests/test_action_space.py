@@ -12,7 +12,8 @@ from flax import struct
 
 from mmpo_jax import envs, evaluate, rollout
 from mmpo_jax.config import ConfigError, StaticConfig, validate_static
-from mmpo_jax.networks import make_networks
+
+from tests.toy import noisy_collect
 
 
 def test_env_action_clips_at_the_bound():
@@ -32,13 +33,7 @@ def _wide_toy(bound, **options):
 def test_collect_and_evaluation_clip_at_the_envs_action_bound():
     """The rollout and the evaluation give the env clip(a, -b, b) with b = env.action_bound: the toy's
     action cost sees exactly that."""
-    env = _wide_toy(2.0)
-    nets = make_networks(2, 2)
-    policy, _ = nets.init(jax.random.PRNGKey(0))
-    policy = policy.replace(log_std=jnp.full((2,), 1.5))  # std 4.5: most samples leave [-2, 2]
-    col = rollout.init_collector(env, jax.random.PRNGKey(1), 8)
-    _, tr = rollout.collect(env, nets, policy, col, jax.random.PRNGKey(2), jnp.float32(0.99), 5,
-                            normalize_obs=False, scale_reward=False, clip_actions=True)
+    tr = noisy_collect(_wide_toy(2.0), clip_actions=True)  # std 4.5: most samples leave [-2, 2]
     a = np.asarray(tr.action)
     assert np.mean(np.abs(a) > 2) > 0.3 and np.mean((np.abs(a) > 1) & (np.abs(a) < 2)) > 0.05
     pos = np.asarray(tr.next_obs)

@@ -12,11 +12,15 @@ and child process that builds it again. So tests that do not depend on the shape
 - `API_STATIC`: `SWEEP`'s static settings as `mmpo_jax.train_grid` keywords.
 - `toy_static(algo)`: the StaticConfig of the single-run toy programs (tests/test_train.py,
   test_device_loops.py, test_thesis_choices.py).
+- `noisy_collect(env, clip_actions)`: 5 rollout steps of 8 envs under a wide untrained policy
+  (tests/test_action_bounds.py, test_action_space.py).
 """
 
 import jax
+import jax.numpy as jnp
 
-from mmpo_jax import config
+from mmpo_jax import config, rollout
+from mmpo_jax.networks import make_networks
 from mmpo_jax.train import make_train
 
 SWEEP = ["env=point_mass", "total_steps=512", "steps_per_iter=128", "num_envs=8", "minibatch_size=32",
@@ -49,3 +53,15 @@ def grid_fn(static):
         return train(hp, key)
 
     return jax.jit(jax.vmap(jax.vmap(counted, (None, 0)), (0, None))), traces
+
+
+def noisy_collect(env, clip_actions: bool):
+    """5 rollout steps of 8 envs of a 2-d, 2-action task (point_mass) under an untrained policy with
+    std 4.5 (log_std 1.5: most samples leave [-2, 2]), raw observations and rewards: the trajectory."""
+    nets = make_networks(2, 2)
+    policy, _ = nets.init(jax.random.PRNGKey(0))
+    policy = policy.replace(log_std=jnp.full((2,), 1.5))
+    col = rollout.init_collector(env, jax.random.PRNGKey(1), 8)
+    _, tr = rollout.collect(env, nets, policy, col, jax.random.PRNGKey(2), jnp.float32(0.99), 5,
+                            normalize_obs=False, scale_reward=False, clip_actions=clip_actions)
+    return tr
