@@ -201,6 +201,13 @@ class Hyperparams:
       a 0/1 selector: 0 = "step", Adam steps on the zero gradient, so the momentum of earlier active
       steps keeps moving the parameters; 1 = "skip", the ramp's Adam and the parameters stay as they
       were, so the ramp moves nothing while its constraint holds (Sec. 3.2.1's two cases).
+    env_start: where the N environments of a run start their first episode, a 0/1 selector (every
+      algorithm): 0 = "sync", all at step 0 of an episode, so tasks that rarely terminate (Swimmer,
+      HalfCheetah, Reacher, a balanced pendulum) keep their N environments at the same time step of
+      their episodes, and each iteration's batch covers one stretch of the episode; 1 = "staggered",
+      environment i starts its first episode as if u_i ~ U{0, ..., episode_length - 1} steps had
+      passed (its first time limit comes u_i steps early), which spreads the batch over the episode.
+      A first episode cut short this way is not logged as an episode return.
     """
 
     eps: Any = 0.015
@@ -221,6 +228,7 @@ class Hyperparams:
     lr_decay: Any = 0.0
     kl_direction: Any = 0.0
     ramp_idle: Any = 0.0
+    env_start: Any = 0.0
 
     def to_dict(self) -> dict[str, float]:
         return {f.name: float(getattr(self, f.name)) for f in dataclasses.fields(self)}
@@ -366,14 +374,16 @@ _HP_RANGES: dict[str, tuple[Any, str]] = {
     "lr_decay": (lambda v: 0 <= v <= 1, "0 <= lr_decay <= 1 (0: constant, 1: linear to 0)"),
     "kl_direction": (lambda v: v in (0.0, 1.0), "kl_direction = new_old (0) or old_new (1)"),
     "ramp_idle": (lambda v: v in (0.0, 1.0), "ramp_idle = step (0) or skip (1)"),
+    "env_start": (lambda v: v in (0.0, 1.0), "env_start = sync (0) or staggered (1)"),
 }
 
 # Traced 0/1 selectors: the names the CLI and the labels use for their values 0 and 1.
-SELECTORS: dict[str, tuple[str, str]] = {"kl_direction": ("new_old", "old_new"), "ramp_idle": ("step", "skip")}
+SELECTORS: dict[str, tuple[str, str]] = {"kl_direction": ("new_old", "old_new"), "ramp_idle": ("step", "skip"),
+                                         "env_start": ("sync", "staggered")}
 
 # Hyperparameters added after runs were made without them, with the value those runs had: a grid
 # point's identity (config.json, checkpoints) leaves them out at that value, so those runs resume.
-ADDED_HPARAMS = {"ramp_idle": 0.0}
+ADDED_HPARAMS = {"ramp_idle": 0.0, "env_start": 0.0}
 
 
 def point_identity(point: dict[str, Any]) -> dict[str, Any]:

@@ -32,7 +32,7 @@ class Transition(NamedTuple):
     truncated: jax.Array      # [N] bool: bootstrap V(next_obs)
     next_obs: jax.Array       # [N, O] normalised true next observation (before any reset)
     episode_return: jax.Array  # [N] raw return of the episode that ended at this step, else 0
-    episode_done: jax.Array   # [N] bool: an episode ended at this step
+    episode_done: jax.Array   # [N] bool: an episode ended at this step (not one cut short by env_start)
 
 
 @flax.struct.dataclass
@@ -42,15 +42,29 @@ class Collector:
     env: Any                          # EnvState [N]
     obs_rms: norm.RunningMeanStd      # [O]
     reward_scaler: norm.RewardScaler  # [N]
-    ep_return: jax.Array              # [N] raw return of the running episodes
+    ep_return: jax.Array              # [N] raw return of the running episodes (NaN: not logged)
 
 
-def init_collector(env, key: jax.Array, num_envs: int) -> Collector:
-    """Reset N environments with independent keys and empty statistics."""
+def start_offsets(key: jax.Array, num_envs: int, episode_length: int, env_start: jax.Array) -> jax.Array:
+    """[N] int32 steps each environment's first episode counts as already passed: 0 with
+    env_start 0 ("sync"), U{0, ..., episode_length - 1} with env_start 1 ("staggered"). Traced."""
+    u = jax.random.randint(key, (num_envs,), 0, episode_length, jnp.int32)
+    return jnp.where(env_start > 0.5, u, jnp.zeros_like(u))
+
+
+def init_collector(env, key: jax.Array, num_envs: int, env_start: jax.Array = 0.0) -> Collector:
+    """Reset N environments with independent keys and empty statistics.
+
+    env_start (Hyperparams.env_start, traced 0/1): with 1 each environment's step counter starts at
+    `start_offsets`, so its first time limit comes that many steps early. The running return of an
+    environment so shortened starts at NaN: its first episode ends unlogged (`make_step`). The reset
+    states are the same at either setting (the offsets draw from `fold_in(key, 1)`)."""
     env_state = jax.vmap(env.reset)(jax.random.split(key, num_envs))
+    offsets = start_offsets(jax.random.fold_in(key, 1), num_envs, env.episode_length, jnp.asarray(env_start))
+    env_state = env_state.replace(steps=env_state.steps + offsets)
     return Collector(env=env_state, obs_rms=norm.rms_init((env.observation_size,)),
                      reward_scaler=norm.reward_scaler_init(num_envs),
-                     ep_return=jnp.zeros((num_envs,), jnp.float32))
+                     ep_return=jnp.where(offsets > 0, jnp.nan, 0.0).astype(jnp.float32))
 
 
 def _normalize(obs_rms: norm.RunningMeanStd, obs: jax.Array, enabled: bool, clip: float) -> jax.Array:
@@ -86,11 +100,12 @@ def make_step(env, nets: Networks, policy: PolicyParams, gamma: jax.Array, norma
         else:
             scaler, scaled = c.reward_scaler, res.reward
         ep_return = c.ep_return + res.reward
+        logged = jnp.logical_and(done, jnp.isfinite(ep_return))  # not a first episode cut short
         tr = Transition(obs=obs, action=action, log_prob=gaussian_log_prob(mean, log_std, action),
                         reward=res.reward, scaled_reward=scaled, terminated=res.terminated,
                         truncated=res.truncated,
                         next_obs=_normalize(obs_rms, res.final_obs, normalize_obs, obs_clip),
-                        episode_return=jnp.where(done, ep_return, 0.0), episode_done=done)
+                        episode_return=jnp.where(logged, ep_return, 0.0), episode_done=logged)
         new = Collector(env=env_state, obs_rms=obs_rms, reward_scaler=scaler,
                         ep_return=jnp.where(done, 0.0, ep_return))
         return new, tr

@@ -131,7 +131,7 @@ def make_trainer(static: StaticConfig, env=None, algorithm: base.Algorithm | Non
     def init(hp: Hyperparams, key: jax.Array) -> TrainState:
         k_algo, k_env, k_run = jax.random.split(key, 3)
         return TrainState(algo=algorithm.init(k_algo, hp),
-                          collector=rollout.init_collector(env, k_env, static.num_envs),
+                          collector=rollout.init_collector(env, k_env, static.num_envs, hp.env_start),
                           key=k_run, iteration=jnp.zeros((), jnp.int32), nan=jnp.zeros((), bool))
 
     def zero(x: jax.Array) -> jax.Array | None:

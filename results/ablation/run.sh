@@ -2,7 +2,7 @@
 # The runs behind results/ablation/README.md: one sweep process per task on one GPU, sharing the card
 # through MPS where nvidia-cuda-mps-control exists. Rerunning the same command resumes every unfinished
 # sweep from its last checkpoint.
-#   bash results/ablation/run.sh RUNS_DIR [SECONDS] [TASKS] [grid|variants|integrator|integrator_ab|num_envs|ramp_idle]
+#   bash results/ablation/run.sh RUNS_DIR [SECONDS] [TASKS] [grid|variants|integrator|integrator_ab|num_envs|ramp_idle|env_start]
 # grid (default): Table 3.4's two configurations x lr_decay 0,1 x kl_direction new_old,old_new on TASKS
 #   (default all seven), and f-PPO x lr_decay 0,1 on $FPPO_TASKS;
 # variants: data=ppo1 and mean_output=tanh at lr_decay=1 x both KL directions on TASKS (the README used
@@ -15,8 +15,11 @@
 # num_envs: Table 3.4's configurations at 16 and $WIDE (default 64) envs per run, one sweep per task
 #   (then: experiments.ablation RUNS/*/ --factor num_envs);
 # ramp_idle: MMPO (eps=0.015) with ramp_idle=step,skip, both in one program per task, at NUM_ENVS
-#   (then: experiments.ablation RUNS/*/ --factor ramp_idle).
-# SECONDS: wall limit per process (default 3600). Then: python -m experiments.ablation RUNS_DIR/*/ --out DIR
+#   (then: experiments.ablation RUNS/*/ --factor ramp_idle);
+# env_start: MMPO (eps=0.015) with env_start=sync,staggered, both in one program per task, at NUM_ENVS
+#   (then: experiments.ablation RUNS/*/ --factor env_start).
+# SECONDS: wall limit per process (default 3600); at the limit a sweep checkpoints the chunk in flight
+#   and stops, killed only GRACE seconds later (default 60). Then: python -m experiments.ablation RUNS_DIR/*/ --out DIR
 set -u
 runs=${1:?RUNS_DIR}; limit=${2:-3600}
 tasks=${3:-inverted_pendulum,inverted_double_pendulum,reacher,hopper,swimmer,halfcheetah,walker2d}
@@ -42,13 +45,15 @@ case $mode in
     for t in ${tasks//,/ }; do jobs+=("mmpo-$t-num-envs|preset=table3.4 env=$t num_envs=16,${WIDE:-64}"); done;;
   ramp_idle)
     for t in ${tasks//,/ }; do jobs+=("mmpo-$t-ramp-idle|algo=mmpo env=$t eps=0.015 ramp_idle=step,skip"); done;;
-  *) echo "mode $mode: valid choices: grid, variants, integrator, integrator_ab, num_envs, ramp_idle" >&2; exit 2;;
+  env_start)
+    for t in ${tasks//,/ }; do jobs+=("mmpo-$t-env-start|algo=mmpo env=$t eps=0.015 env_start=sync,staggered"); done;;
+  *) echo "mode $mode: valid choices: grid, variants, integrator, integrator_ab, num_envs, ramp_idle, env_start" >&2; exit 2;;
 esac
 mkdir -p "$runs"
 export XLA_PYTHON_CLIENT_MEM_FRACTION=$(python3 -c "print(f'{0.9 / ${#jobs[@]}:.3f}')")
 for j in "${jobs[@]}"; do
   name=${j%%|*}; words=${j#*|}
-  timeout -k 5 "$limit" python3 -m experiments.sweep $words $common out="$runs/$name" > "$runs/$name.log" 2>&1 &
+  timeout -k "${GRACE:-60}" "$limit" python3 -m experiments.sweep $words $common out="$runs/$name" > "$runs/$name.log" 2>&1 &
 done
 wait
 mps_stop
