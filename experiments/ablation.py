@@ -13,7 +13,7 @@ curves (metrics.npz) give scores without KL statistics; an arm split over severa
 sets) is pooled.
 
 Each run directory is a sweep of one task (`results/ablation/run.sh` makes them). An *arm* is one
-setting of the factors `lr_decay`, `kl_direction`, `ramp_idle`, `env_start` (grid points of a sweep), `data`, `mean_output`,
+setting of the factors `lr_decay` and the 0/1 selectors (`kl_direction`, `ramp_idle`, `env_start`: grid points of a sweep), `data`, `mean_output`,
 `integrator`, `contacts` and `action_space` (static keys of a sweep); a *cell* is one task x base configuration (MMPO eps=0.015, MMPO+Ent
 eps=0.02 beta=-0.003, f-PPO alpha=-1). For a factor with the default level a and the alternative b,
 each cell compares the sampled-action final returns of all seeds with b against all seeds with a, the
@@ -39,12 +39,14 @@ import numpy as np
 from experiments import curve_tables, files, presets, report
 from mmpo_jax import config, envs
 
-FACTORS = ("lr_decay", "kl_direction", "ramp_idle", "env_start", "data", "mean_output", "integrator", "contacts", "action_space")
-LEVEL_NAMES = {"lr_decay": {0.0: "constant", 1.0: "linear"}, "kl_direction": {0.0: "new_old", 1.0: "old_new"},
-               "ramp_idle": {0.0: "step", 1.0: "skip"}, "env_start": {0.0: "sync", 1.0: "staggered"}}
+# The factors that are grid points of a sweep (traced hyperparameters at 0 or 1): the learning-rate
+# schedule and every 0/1 selector of mmpo_jax.config, named as the CLI names their levels.
+TRACED = ("lr_decay", *config.SELECTORS)
+FACTORS = (*TRACED, "data", "mean_output", "integrator", "contacts", "action_space")
+LEVEL_NAMES = {"lr_decay": {0.0: "constant", 1.0: "linear"},
+               **{f: {0.0: zero, 1.0: one} for f, (zero, one) in config.SELECTORS.items()}}
 MARGIN, LEVEL, RESAMPLES = 0.1, 0.9, 4000
-ALTERNATIVES = {"lr_decay": (0.0, 1.0), "kl_direction": (0.0, 1.0), "ramp_idle": (0.0, 1.0), "env_start": (0.0, 1.0),
-                "data": ("vecnormalize", "ppo1"),
+ALTERNATIVES = {**{f: (0.0, 1.0) for f in TRACED}, "data": ("vecnormalize", "ppo1"),
                 "mean_output": ("linear", "tanh"), "integrator": ("euler", "rk4"),
                 "contacts": ("brax", "gym"), "action_space": ("unit", "gym"), "num_envs": ()}
 # num_envs (`--factor num_envs` only): the library's width against the one other width among the arms;
@@ -72,8 +74,7 @@ def arms(data: dict[str, Any]) -> list[dict[str, Any]]:
             hp = {k: (math.inf if v is None else v) for k, v in hp.items()}
             ok = ~np.asarray(g["nan"][c], bool)
             arm = {"task": g["task"], "algo": g["algo"], "base": base_label(g["algo"], hp),
-                   "lr_decay": float(hp.get("lr_decay", 0.0)), "kl_direction": float(hp.get("kl_direction", 0.0)),
-                   "ramp_idle": float(hp.get("ramp_idle", 0.0)), "env_start": float(hp.get("env_start", 0.0)),
+                   **{f: float(hp.get(f, 0.0)) for f in TRACED},
                    "data": static.get("data", "vecnormalize"), "mean_output": static.get("mean_output", "linear"),
                    "integrator": static.get("integrator", "euler"), "contacts": static.get("contacts", "brax"),
                    "action_space": static.get("action_space", "unit"),
@@ -255,8 +256,7 @@ def library_defaults() -> dict[str, Any]:
     """MMPO's current level of each factor (mmpo_jax.config's defaults). The integrator: the one of
     every task not in envs.DEFAULT_INTEGRATOR (its per-task RK4 choices came from this comparison)."""
     hp, st = config.default_hparams("mmpo"), config.default_static("mmpo")
-    return {"lr_decay": float(hp.lr_decay), "kl_direction": float(hp.kl_direction),
-            "ramp_idle": float(hp.ramp_idle), "env_start": float(hp.env_start), "data": st.data,
+    return {**{f: float(getattr(hp, f)) for f in TRACED}, "data": st.data,
             "mean_output": st.mean_output, "integrator": envs.BASE_INTEGRATOR, "contacts": st.contacts,
             "action_space": st.action_space}
 
