@@ -158,15 +158,16 @@ def auto_chunk(n: int) -> int:
 def plan(static: StaticConfig, points: list[dict[str, float]], seeds: Sequence[int], runs: range | None = None,
          devices: Sequence[Any] | None = None, trainer: Any = None) -> GridProgram:
     """Lay out runs `runs` (default: all len(points) x len(seeds)) of one static configuration on
-    `devices` (default: every local device; fewer runs than devices use one device per run)."""
+    `devices` (default: every local device; fewer runs than devices use one device per run). On one
+    device the rollout resets lazily; split over several it resets every step (`make_trainer`)."""
     from mmpo_jax.train import make_trainer
 
-    trainer = trainer if trainer is not None else make_trainer(static)
     C, S = len(points), len(seeds)
     runs = range(C * S) if runs is None else runs
     cfg_of = np.array([i // S for i in runs])
     devs = list(jax.local_devices() if devices is None else devices)[:max(1, len(runs))]
     D = len(devs)
+    trainer = trainer if trainer is not None else make_trainer(static, resets="lazy" if D == 1 else "always")
     sh = sharding.runs_sharding(sharding.runs_mesh(devs))
     hps = jax.device_put(sharding.pad(jax.tree.map(lambda x: x[cfg_of], stack_hparams(points)), D), sh)
     return GridProgram(trainer=trainer, points=list(points), runs=runs, config_of=cfg_of,

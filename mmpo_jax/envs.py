@@ -17,8 +17,15 @@ Conventions:
   and the step did NOT terminate; GAE bootstraps V(final_obs). `final_obs` is the true next
   observation before any reset; `state.obs` is the observation the policy sees next (the reset
   one when the episode ended).
-- Exactly one reset is computed per step (selected by `jnp.where`, not `lax.cond`: under vmap
-  both branches run anyway, and a select keeps the step free of device-host syncs on GPU).
+- Resets (`Env.step_batch`, RESETS): `Env.step` of ONE environment draws its reset every step and
+  selects it where the episode ended (`jnp.where`: under vmap a `lax.cond` would run both branches).
+  A whole batch stepped by `step_batch(..., resets="lazy")` (what training uses on one device)
+  computes the batch's resets only in steps where some episode ended (one `lax.cond` on the batch's
+  `any(done)`, outside the per-env vmap), with the same results as `vmap(step)`: a reset costs about
+  one physics step, so most steps of tasks that seldom terminate skip a fifth of their physics.
+  "always" is `vmap(step)` (no batch-wide predicate: a program split over several devices keeps
+  its runs free of cross-device communication); "none" never resets (evaluation, which scores
+  each env's first episode only).
 - Limits: Reacher 50 steps (as gym), all others 1000; `episode_length=` overrides.
 - Swimmer: brax's `Swimmer` class only allows the `generalized` backend, so `MJXSwimmer` rebuilds
   it on `brax.envs.base.PipelineEnv` with `backend="mjx"` from brax's shipped `swimmer.xml`, with
@@ -94,6 +101,11 @@ class StepResult(NamedTuple):
     final_obs: jax.Array  # [obs_size] true next observation, before any reset
 
 
+# How `Env.step_batch` auto-resets a batch: every step (vmap of `Env.step`), only in steps where an
+# episode ended (one batch-wide lax.cond), or never (evaluation).
+RESETS = ("lazy", "always", "none")
+
+
 def _select(pred, on_true, on_false):
     """Tree-wise `where` with a scalar predicate (one env; vmap outside)."""
     return jax.tree_util.tree_map(lambda a, b: jnp.where(pred, a, b), on_true, on_false)
@@ -124,28 +136,52 @@ class Env:
         inner, obs = self._reset_inner(reset_key)
         return EnvState(inner=inner, obs=obs, steps=jnp.zeros((), jnp.int32), key=next_key)
 
-    def step(self, state: EnvState, action: jax.Array) -> tuple[EnvState, StepResult]:
+    def _advance(self, state: EnvState, action: jax.Array) -> tuple[EnvState, StepResult, jax.Array]:
+        """One env's step before its auto-reset: (state stepped, key not yet split; result; done)."""
         inner, obs, reward, terminated = self._step_inner(state.inner, action)
         steps = state.steps + 1
         terminated = jnp.asarray(terminated, bool)
         truncated = jnp.logical_and(steps >= self.episode_length, jnp.logical_not(terminated))
-        done = jnp.logical_or(terminated, truncated)
+        result = StepResult(reward=jnp.asarray(reward, jnp.float32), terminated=terminated,
+                            truncated=truncated, final_obs=obs)
+        return (EnvState(inner=inner, obs=obs, steps=steps, key=state.key), result,
+                jnp.logical_or(terminated, truncated))
+
+    def _restart(self, stepped: EnvState, done: jax.Array, reset: tuple, next_key: jax.Array) -> EnvState:
+        """One env after its step: the reset (inner, obs) where `done`, else `stepped`; next key."""
+        reset_inner, reset_obs = reset
+        return EnvState(inner=_select(done, reset_inner, stepped.inner),
+                        obs=jnp.where(done, reset_obs, stepped.obs),
+                        steps=jnp.where(done, jnp.zeros_like(stepped.steps), stepped.steps), key=next_key)
+
+    def step(self, state: EnvState, action: jax.Array) -> tuple[EnvState, StepResult]:
+        stepped, result, done = self._advance(state, action)
         # A fresh key every step: the reset drawn here is used only if the episode ended.
         next_key, reset_key = jax.random.split(state.key)
-        reset_inner, reset_obs = self._reset_inner(reset_key)
-        new_state = EnvState(
-            inner=_select(done, reset_inner, inner),
-            obs=jnp.where(done, reset_obs, obs),
-            steps=jnp.where(done, jnp.zeros_like(steps), steps),
-            key=next_key,
-        )
-        result = StepResult(
-            reward=jnp.asarray(reward, jnp.float32),
-            terminated=terminated,
-            truncated=truncated,
-            final_obs=obs,
-        )
-        return new_state, result
+        return self._restart(stepped, done, self._reset_inner(reset_key), next_key), result
+
+    def step_batch(self, states: EnvState, actions: jax.Array, resets: str = "lazy") -> tuple[EnvState, StepResult]:
+        """`jax.vmap(self.step)` over a batch: states [N], actions [N, A] -> (states [N], StepResult [N]).
+
+        resets (RESETS): "always" is vmap(step) itself. "lazy" draws the same reset keys every step
+        but computes the batch's resets (`_reset_inner`, about one physics step of work) under a
+        `lax.cond` on any(done), only in steps where some episode ended; the states it returns are
+        vmap(step)'s (a reset is a pure function of its key). "none" skips resets: an ended episode's
+        state keeps stepping, for callers that read each env's first episode only."""
+        if resets not in RESETS:
+            raise ValueError(f"resets={resets!r}; expected one of {', '.join(RESETS)}")
+        if resets == "always":
+            return jax.vmap(self.step)(states, actions)
+        stepped, results, done = jax.vmap(self._advance)(states, actions)
+        if resets == "none":
+            return stepped, results
+        keys = jax.vmap(jax.random.split)(stepped.key)  # [N, 2, ...]: (next key, reset key) per env
+        next_key, reset_key = keys[:, 0], keys[:, 1]
+
+        def with_resets():
+            return jax.vmap(self._restart)(stepped, done, jax.vmap(self._reset_inner)(reset_key), next_key)
+
+        return jax.lax.cond(jnp.any(done), with_resets, lambda: stepped.replace(key=next_key)), results
 
     def __repr__(self):
         return (
@@ -221,18 +257,19 @@ def merge_batch_axes(tree: Any) -> Any:
     return jax.tree.map(lambda x: x.reshape((x.shape[0] * x.shape[1],) + x.shape[2:]), tree)
 
 
-def batched_step(env: "Env"):
-    """`jax.vmap(env.step)` over [N] environments whose own vmap (over runs, configs, ...) steps ONE
-    flat batch: under `vmap` the [R, N, ...] states are reshaped to [R * N, ...], stepped by one
-    `vmap(env.step)` and reshaped back (`jax.custom_batching.custom_vmap`; nested vmaps flatten
-    recursively). Same per-environment arithmetic as nested vmaps, which batch every MJX op over two
-    leading axes, and the flat program compiles faster.
+def batched_step(env: "Env", resets: str = "lazy"):
+    """`env.step_batch(..., resets)` (vmap(env.step) in effect) over [N] environments whose own vmap
+    (over runs, configs, ...) steps ONE flat batch: under `vmap` the [R, N, ...] states are reshaped
+    to [R * N, ...], stepped by one `step_batch` and reshaped back (`jax.custom_batching.custom_vmap`;
+    nested vmaps flatten recursively). Same per-environment arithmetic as nested vmaps, which batch
+    every MJX op over two leading axes; the flat program compiles faster, and a "lazy" reset's
+    condition covers the whole flat batch (not a vmapped cond, which would compute both branches).
 
     (states [N], actions [N, A]) -> (states [N], StepResult [N])."""
 
     @jax.custom_batching.custom_vmap
     def step(states, actions):
-        return jax.vmap(env.step)(states, actions)
+        return env.step_batch(states, actions, resets)
 
     @step.def_vmap
     def _flat(axis_size, in_batched, states, actions):

@@ -22,13 +22,14 @@ from mmpo_jax.networks import Networks, gaussian_sample, make_networks
 
 def run_episodes(env, act: Callable, key: jax.Array, num: int, clip_actions: bool = True) -> jax.Array:
     """Raw returns [num] of one episode per environment; act(obs [num, O], key) -> actions [num, A],
-    given to the env clipped to [-b, b], b = env.action_bound (clip_actions), or raw (the simulator clamps them)."""
+    given to the env clipped to [-b, b], b = env.action_bound (clip_actions), or raw (the simulator clamps them).
+    No env is reset (`resets="none"`): the steps after an episode's end count for nothing."""
     k_reset, k_act = jax.random.split(key)
     state = jax.vmap(env.reset)(jax.random.split(k_reset, num))
 
     def step(carry, k):
         s, total, alive = carry
-        s, res = jax.vmap(env.step)(s, env_action(act(s.obs, k), clip_actions, env.action_bound))
+        s, res = env.step_batch(s, env_action(act(s.obs, k), clip_actions, env.action_bound), resets="none")
         total = total + jnp.where(alive, res.reward, 0.0)
         alive = alive & ~(res.terminated | res.truncated)
         return (s, total, alive), None

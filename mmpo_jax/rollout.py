@@ -78,15 +78,17 @@ def env_action(action: jax.Array, clip_actions: bool, bound: float = 1.0) -> jax
 
 
 def make_step(env, nets: Networks, policy: PolicyParams, gamma: jax.Array, normalize_obs: bool = True,
-              scale_reward: bool = True, clip_actions: bool = True, obs_clip: float = 10.0):
+              scale_reward: bool = True, clip_actions: bool = True, obs_clip: float = 10.0,
+              resets: str = "lazy"):
     """The rollout's scan body `step(collector, key) -> (collector, Transition [N])`: one step of the N
     environments under `policy` (`collect` scans it; the training loop scans it itself).
 
     clip_actions: the env gets clip(a, -b, b) with b = env.action_bound (StaticConfig.action_bounds
     "clip"), else the raw sample ("simulator": the simulator clamps the controls, the control cost sees the raw action).
     obs_clip: the bound of normalised observations (StaticConfig.obs_clip: 10, or 5 with data="ppo1").
+    resets: how the batch auto-resets (`envs.RESETS`; the same transitions either way).
     """
-    env_step = batched_step(env)  # one flat batch of environments under the caller's vmaps
+    env_step = batched_step(env, resets)  # one flat batch of environments under the caller's vmaps
 
     def step(c: Collector, k: jax.Array) -> tuple[Collector, Transition]:
         obs_rms = norm.rms_update(c.obs_rms, c.env.obs) if normalize_obs else c.obs_rms
@@ -116,10 +118,10 @@ def make_step(env, nets: Networks, policy: PolicyParams, gamma: jax.Array, norma
 def collect(env, nets: Networks, policy: PolicyParams, collector: Collector, key: jax.Array,
             gamma: jax.Array, length: int, normalize_obs: bool = True,
             scale_reward: bool = True, clip_actions: bool = True,
-            obs_clip: float = 10.0) -> tuple[Collector, Transition]:
+            obs_clip: float = 10.0, resets: str = "lazy") -> tuple[Collector, Transition]:
     """Run `length` steps of the N environments under `policy`; returns Transition [length, N].
 
     A `lax.scan` of `make_step(...)` over `jax.random.split(key, length)` (one key per step).
     """
-    step = make_step(env, nets, policy, gamma, normalize_obs, scale_reward, clip_actions, obs_clip)
+    step = make_step(env, nets, policy, gamma, normalize_obs, scale_reward, clip_actions, obs_clip, resets)
     return jax.lax.scan(step, collector, jax.random.split(key, length))

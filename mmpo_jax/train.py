@@ -59,6 +59,7 @@ class Trainer(NamedTuple):
     iteration: Callable
     collect: Callable  # (state, hparams, key) -> (collector, traj, Batch): an iteration's first half
     update: Callable   # (state, batch, hparams, key) -> (AlgoState, info): its second half
+    resets: str = "lazy"  # the rollout's auto-reset (envs.RESETS)
 
 
 def _flat(x: jax.Array) -> jax.Array:
@@ -117,11 +118,14 @@ def _freeze_if_diverged(diverged: jax.Array, last_finite: base.AlgoState, new: b
 
 
 def make_trainer(static: StaticConfig, env=None, algorithm: base.Algorithm | None = None,
-                 opaque_copies: bool = True) -> Trainer:
+                 opaque_copies: bool = True, resets: str = "lazy") -> Trainer:
     """Pure init/run functions for one run of `static` (vmap them over seeds and Hyperparams).
 
     opaque_copies: scan the loop bodies through `device_loops.on_device` (the default; the same
-    values, the loops stay on a GPU); False scans them bare."""
+    values, the loops stay on a GPU); False scans them bare.
+    resets: the rollout's auto-reset (`envs.RESETS`): "lazy" computes resets only in steps where an
+    episode of the flat batch ended; "always" every step, which a program split over several devices
+    needs to stay free of cross-device communication (`api.plan` picks). The same values either way."""
     validate_static(static)
     env = env if env is not None else envs.for_static(static)
     nets = make_networks(env.observation_size, env.action_size, static.hidden, static.activation, static.mean_output)
@@ -141,7 +145,7 @@ def make_trainer(static: StaticConfig, env=None, algorithm: base.Algorithm | Non
         """The first half of an iteration: T steps with pi_old, GAE -> (collector, traj, Batch [T])."""
         z = zero(state.iteration)
         step = rollout.make_step(env, nets, state.algo.policy, hp.gamma, static.normalize_obs,
-                                 static.reward_scaling, static.clip_actions, static.obs_clip)
+                                 static.reward_scaling, static.clip_actions, static.obs_clip, resets)
         collector, traj = jax.lax.scan(device_loops.on_device(z, step, inputs=False), state.collector,
                                        jax.random.split(key, static.rollout_length))
         return collector, traj, make_batch(nets, state.algo, traj, hp, z)
@@ -177,7 +181,7 @@ def make_trainer(static: StaticConfig, env=None, algorithm: base.Algorithm | Non
     def run(state: TrainState, hp: Hyperparams, num_iterations: int) -> tuple[TrainState, dict]:
         return jax.lax.scan(lambda s, _: iteration(s, hp), state, None, length=num_iterations)
 
-    return Trainer(static, env, nets, algorithm, init, run, iteration, collect, update)
+    return Trainer(static, env, nets, algorithm, init, run, iteration, collect, update, resets)
 
 
 def make_train(static: StaticConfig, env=None, algorithm: base.Algorithm | None = None,

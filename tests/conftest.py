@@ -4,7 +4,7 @@
   .pytest_cache (kept between runs, shared by the xdist workers), so a program compiled once, by
   any test, worker or earlier run, is loaded instead of compiled again.
 - `mjx` (session): each MJX task built once and its rollout program compiled once per process;
-  `mjx.env(name, **make_kwargs)` and `mjx.rollout(name, keys, actions, **make_kwargs)`.
+  `mjx.env(name, **make_kwargs)` and `mjx.rollout(name, keys, actions, resets="always", **make_kwargs)`.
 - `child_env` (session): the environment for a child process (`python -m experiments.sweep`, a
   script): this checkout first on the path and the same compilation cache, so a child loads the
   programs the tests (or earlier children) compiled.
@@ -178,13 +178,13 @@ def _qs(inner):
     return inner.pipeline_state.q, inner.pipeline_state.qd
 
 
-def _rollout(env, keys, actions):
+def _rollout(env, resets, keys, actions):
     import jax
 
     state = jax.vmap(env.reset)(keys)
 
     def body(s, a):
-        s, r = jax.vmap(env.step)(s, a)
+        s, r = env.step_batch(s, a, resets)
         return s, (r, s.obs, s.steps, _qs(s.inner)[0])
 
     _, (res, obs, steps, q) = jax.lax.scan(body, state, actions)
@@ -205,22 +205,23 @@ class MJX:
             return envs.make(name, **dict(kwargs))
 
     @functools.lru_cache(maxsize=None)
-    def _rollout_fn(self, name, kwargs):
+    def _rollout_fn(self, name, kwargs, resets):
         import jax
 
-        return jax.jit(functools.partial(_rollout, self._env(name, kwargs)))
+        return jax.jit(functools.partial(_rollout, self._env(name, kwargs), resets))
 
     def env(self, name, **make_kwargs):
         """`envs.make(name, **make_kwargs)`, built once (treat it as read-only)."""
         return self._env(name, tuple(sorted(make_kwargs.items())))
 
-    def rollout(self, name, keys, actions, **make_kwargs) -> Rollout:
-        """Reset len(keys) envs and step them with actions [T, N, A] in one compiled scan; the
-        program is compiled once per (task, make_kwargs, shapes)."""
+    def rollout(self, name, keys, actions, resets="always", **make_kwargs) -> Rollout:
+        """Reset len(keys) envs and step them with actions [T, N, A] in one compiled scan
+        (`env.step_batch(..., resets)`; "always" is vmap(env.step)); the program is compiled once per
+        (task, make_kwargs, resets, shapes)."""
         import jax.numpy as jnp
         import numpy as np
 
-        fn = self._rollout_fn(name, tuple(sorted(make_kwargs.items())))
+        fn = self._rollout_fn(name, tuple(sorted(make_kwargs.items())), resets)
         out = fn(keys, jnp.asarray(actions, jnp.float32))
         return Rollout(*[np.asarray(x) for x in out])
 

@@ -18,6 +18,9 @@ Flags of every mode
 - max_seconds (0 = none): no measurement starts after this wall time, nor one whose expected length
   (the longest of its kind so far) would pass it. hard_seconds (0 = off): a watchdog records what
   was running and ends the process with exit status 3.
+- resets (`lazy`; raw and train): the env batch's auto-reset, `envs.RESETS`: `lazy` (resets computed
+  only in steps where an episode ended, as training on one device) or `always` (every step: vmap of
+  `Env.step`, as training split over several devices).
 - procs (1; raw and train): K > 1 splits the tasks over K child processes that compile at the same
   time and then take turns on the device (`experiments.bench.procs`).
 
@@ -61,7 +64,7 @@ DEFAULTS = {
     "async_copies": "1", "cholesky": "default", "raw_actions": "uniform", "perturb": "1e-6",
     "procs": "1", "disable": "none", "mps": "0", "runs_dir": "", "solver_actions": "uniform",
     "solver_train_iters": "4", "out": "benchmarks", "tag": "", "order": "batch_outer",
-    "max_seconds": "0", "hard_seconds": "0", "batch": "8",
+    "max_seconds": "0", "hard_seconds": "0", "batch": "8", "resets": "lazy",
     # train
     "algo": "mmpo", "runs": "12", "num_envs": "16", "iterations": "2", "total_steps": "1000000",
     "steps_per_iter": "", "epochs": "", "minibatch_size": "", "learner_unroll": "", "inner": "0",
@@ -92,7 +95,7 @@ COMPARE_MODES = ("solver", "cholesky", "integrator", "contacts")
 RAW_ACTIONS = ("uniform", "normal")
 FLAG_CHOICES = {"async_copies": ("0", "1"), "command_buffers": ("0", "1"), "raw_actions": RAW_ACTIONS,
                 "solver_actions": ("uniform", "policy"), "order": ("batch_outer", "task_outer"),
-                "cholesky": ("default", *envs.CHOLESKY_CHOICES)}
+                "cholesky": ("default", *envs.CHOLESKY_CHOICES), "resets": ("lazy", "always")}
 """Flags with a fixed set of values; `parse_flags` rejects any other, naming the choices."""
 
 

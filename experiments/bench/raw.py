@@ -21,10 +21,13 @@ from experiments.bench.common import block, env_opt, error_text, make_env, rando
 from experiments.bench.flags import cholesky_choice, settings, task_list
 
 
-def make_raw_runner(env, batch, steps, actions="uniform", donate=True):
-    """jit((state [batch], key) -> (state, reward sum)): `steps` vmapped steps with random actions of
-    kind `actions`. donate: the input state's buffers are reused (callers thread the state)."""
-    step = jax.vmap(env.step)
+def make_raw_runner(env, batch, steps, actions="uniform", donate=True, resets="lazy"):
+    """jit((state [batch], key) -> (state, reward sum)): `steps` batch steps (`env.step_batch` with
+    `resets`, envs.RESETS: "lazy" as training steps on one device, "always" vmap(env.step)) with
+    random actions of kind `actions`. donate: the input state's buffers are reused (callers thread
+    the state)."""
+    def step(state, action):
+        return env.step_batch(state, action, resets)
 
     def body(state, key):
         state, res = step(state, random_actions(key, (batch, env.action_size), actions))
@@ -51,9 +54,9 @@ def initial_batch(env, batch, key):
     return state.replace(key=jax.random.split(key, batch))
 
 
-def compile_raw(env, batch, steps, seed, actions="uniform"):
+def compile_raw(env, batch, steps, seed, actions="uniform", resets="lazy"):
     """(compiled raw runner, seconds of `lower().compile()`), from abstract shapes (no device work)."""
-    run = make_raw_runner(env, batch, steps, actions)
+    run = make_raw_runner(env, batch, steps, actions, resets=resets)
     state = jax.eval_shape(lambda k: initial_batch(env, batch, k), raw_key(seed))
     t0 = time.perf_counter()
     compiled = run.lower(state, jax.ShapeDtypeStruct((2,), jnp.uint32)).compile()
@@ -83,11 +86,11 @@ def raw_rates(batch, steps, first_s, times):
             "step_latency_ms": 1e3 * best / steps}
 
 
-def bench_raw_one(env, batch, steps, repeats, seed, compiled=None, actions="uniform"):
+def bench_raw_one(env, batch, steps, repeats, seed, compiled=None, actions="uniform", resets="lazy"):
     """One (env, batch): reset, first call, steady calls; `compiled` (from compile_raw) keeps the
     compile out of the first call. `device_window`: the wall-clock [start, end] of its device use."""
     key = raw_key(seed)
-    run = compiled if compiled is not None else make_raw_runner(env, batch, steps, actions)
+    run = compiled if compiled is not None else make_raw_runner(env, batch, steps, actions, resets=resets)
     window = [time.time()]
     t0 = time.perf_counter()
     state = block(initial_batch(env, batch, key))
@@ -98,10 +101,10 @@ def bench_raw_one(env, batch, steps, repeats, seed, compiled=None, actions="unif
             "finite": bool(np.isfinite(float(total)))}
 
 
-def prepare_raw(env, batch, steps, seed=0, actions="uniform"):
+def prepare_raw(env, batch, steps, seed=0, actions="uniform", resets="lazy"):
     """The compiled raw runner and its initial batch (the train mode's raw peer)."""
     key = raw_key(seed)
-    compiled, compile_s = compile_raw(env, batch, steps, seed, actions)
+    compiled, compile_s = compile_raw(env, batch, steps, seed, actions, resets)
     return {"compiled": compiled, "state": block(initial_batch(env, batch, key)), "key": key,
             "batch": batch, "steps": steps, "compile_s": compile_s}
 
@@ -152,7 +155,7 @@ def run_raw(flags, rec):
     all first, then time alone on the device."""
     plan = raw_plan(flags)
     steps, repeats, seed = int(flags["steps"]), int(flags["repeats"]), int(flags["seed"])
-    start, limit, actions = time.time(), float(flags["max_seconds"]), flags["raw_actions"]
+    start, limit, actions, resets = time.time(), float(flags["max_seconds"]), flags["raw_actions"], flags["resets"]
     cache, compiled = {}, {}
 
     def env_of(task, it, ls, off):
@@ -171,7 +174,7 @@ def run_raw(flags, rec):
                 break
             if not isinstance(env, Exception):
                 try:
-                    compiled[(task, it, ls, off, batch)] = compile_raw(env, batch, steps, seed, actions)
+                    compiled[(task, it, ls, off, batch)] = compile_raw(env, batch, steps, seed, actions, resets)
                 except Exception as err:
                     compiled[(task, it, ls, off, batch)] = err
         turn.compiled()
@@ -181,14 +184,15 @@ def run_raw(flags, rec):
                 print(f"max_seconds reached; skipping {task} batch {batch}", flush=True)
                 continue
             row = {"task": task, "batch": batch, "steps": steps, "repeats": repeats,
-                   "ls_iterations": ls, "solver_iterations": it, "disable": off}
+                   "ls_iterations": ls, "solver_iterations": it, "disable": off, "resets": resets}
             try:
                 env = env_of(task, it, ls, off)
                 pre = compiled.get((task, it, ls, off, batch))
                 for err in (env, pre):
                     if isinstance(err, Exception):
                         raise err
-                row.update(bench_raw_one(env, batch, steps, repeats, seed, pre[0] if pre else None, actions))
+                row.update(bench_raw_one(env, batch, steps, repeats, seed, pre[0] if pre else None, actions,
+                                         resets))
                 if pre:
                     row["compile_s_est"] = row["compile_s"] = pre[1]
                     row["compile_note"] = turn.note

@@ -51,7 +51,7 @@ def train_row(flags, static):
             "rollout_length": static.rollout_length, "epochs": static.epochs,
             "minibatch_size": static.minibatch_size, "sequential_env_steps": static.rollout_length * iterations,
             "ls_iterations": one_setting(flags), "solver_iterations": one_setting(flags, "solver_iterations"),
-            "repeats": int(flags["repeats"]), "learner_unroll": static.learner_unroll}
+            "repeats": int(flags["repeats"]), "learner_unroll": static.learner_unroll, "resets": flags["resets"]}
 
 
 def train_rates(raw, tr, iterations):
@@ -86,15 +86,16 @@ def prepare_train_task(flags, task):
         row["opt"] = env_opt(env)
         hps = run_hparams(static.algo, row["runs"])
         prep = {"env": env, "task": task,
-                "raw": prepare_raw(env, row["batch"], row["sequential_env_steps"], actions=flags["raw_actions"]),
-                "train": prepare_training(static, env, hps, row["iterations"])}
+                "raw": prepare_raw(env, row["batch"], row["sequential_env_steps"], actions=flags["raw_actions"],
+                                   resets=flags["resets"]),
+                "train": prepare_training(static, env, hps, row["iterations"], resets=flags["resets"])}
         if flags["inner"] == "1" and hasattr(env, "brax_env"):
             prep["inner"] = prepare_inner_raw(env, row["batch"], row["sequential_env_steps"],
                                               actions=flags["raw_actions"])
         row["train_loops"] = hlo_loops(prep["train"]["compiled"])
         row["raw_loops"] = hlo_loops(prep["raw"]["compiled"])
         if flags["split"] == "1":
-            prep["split"] = prepare_split(static, env, hps)
+            prep["split"] = prepare_split(static, env, hps, resets=flags["resets"])
         row["prepare_s"] = time.perf_counter() - t0
         return row, prep
     except Exception as err:  # recorded; the other tasks go on

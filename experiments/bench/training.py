@@ -46,12 +46,12 @@ def init_states(trainer, hps, seed=0):
     return block(jax.jit(jax.vmap(trainer.init))(hps, keys))
 
 
-def prepare_training(static, env, hps, iterations, seed=0):
-    """Init states and the compiled `jit(vmap(trainer.run))`. timing: init_s (the vmapped init, its
-    compile included), lower_s (tracing), compile_s (lower + XLA compile)."""
+def prepare_training(static, env, hps, iterations, seed=0, resets="lazy"):
+    """Init states and the compiled `jit(vmap(trainer.run))` (`make_trainer`'s `resets`). timing:
+    init_s (the vmapped init, its compile included), lower_s (tracing), compile_s (lower + XLA compile)."""
     from mmpo_jax.train import make_trainer
 
-    trainer = make_trainer(static, env)
+    trainer = make_trainer(static, env, resets=resets)
     t0 = time.perf_counter()
     states = init_states(trainer, hps, seed)
     init_s = time.perf_counter() - t0
@@ -90,12 +90,12 @@ def time_training(static, env, hps, iterations, repeats, seed=0):
     return measure_training(prepare_training(static, env, hps, iterations, seed), repeats)
 
 
-def prepare_split(static, env, hps, seed=0):
+def prepare_split(static, env, hps, seed=0, resets="lazy"):
     """The split's four compiled programs (module docstring) from the R runs' initial states, with the
     compile times of collect and update and the kernel counts of update and rollout."""
     from mmpo_jax.train import make_trainer
 
-    trainer = make_trainer(static, env)
+    trainer = make_trainer(static, env, resets=resets)
     states = init_states(trainer, hps, seed)
     collect = jax.jit(jax.vmap(lambda st, hp: trainer.collect(st, hp, st.key)[2]))
     rollout_only = jax.jit(jax.vmap(lambda st, hp: trainer.collect(st, hp, st.key)[1]))
