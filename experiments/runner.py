@@ -13,8 +13,9 @@ a second one stops at once (experiments/interrupts.py). Test hook: MMPO_SWEEP_ST
 stops right after the N-th checkpoint; N:kill instead kills the process (SIGKILL) there, as an
 out-of-memory kill would.
 
-`run_sweep(spec, only=(task, group))` runs one piece and writes no report: the worker processes of
-experiments/workers.py run the pieces side by side, and their parent calls `finish` once.
+`run_sweep(spec, only=(task, group))` runs one piece and writes no report, `run_baseline(spec, task)`
+one task's random-action baseline: the worker processes of experiments/workers.py run them side by
+side, and their parent calls `finish` once.
 """
 
 from __future__ import annotations
@@ -391,9 +392,8 @@ def prepare_run_dir(spec: SweepSpec) -> bool:
 
 
 def run_sweep(spec: SweepSpec, only: tuple[str, str] | None = None) -> int:
-    """Run every piece (task x group) not yet finished, then write the report; with `only`
-    (task, group name), that piece alone (and its task's random baseline when the group is the
-    first), without the report."""
+    """Run every piece (task x group) not yet finished, each task's random-action baseline first, then
+    write the report; with `only` (task, group name), that piece alone, without baseline or report."""
     progress = Progress(spec.progress)
     try:
         place = make_placement(spec)  # before anything is created or computed
@@ -426,6 +426,16 @@ def ensure_random_baseline(spec: SweepSpec, task: str, progress: Progress) -> No
                  f"{len(spec.seeds)} seeds, {time.perf_counter() - t0:.1f} s with compile)")
 
 
+def run_baseline(spec: SweepSpec, task: str) -> int:
+    """parts/random__<task>.json (`ensure_random_baseline`) alone: 0, or 130 when interrupted (the
+    file is written whole or not at all)."""
+    try:
+        ensure_random_baseline(spec, task, Progress(spec.progress))
+    except KeyboardInterrupt:
+        return 130
+    return 0
+
+
 def _run_sweep(spec: SweepSpec, progress: Progress, t_start: float, place: Placement, only,
                fresh: bool, request: interrupts.StopRequest) -> int:
     limit = os.environ.get(STOP_ENV)
@@ -440,7 +450,7 @@ def _run_sweep(spec: SweepSpec, progress: Progress, t_start: float, place: Place
             if only is not None and task != only[0]:
                 continue
             request.check()
-            if place.process_index == 0 and (only is None or only[1] == spec.groups[0].name):
+            if place.process_index == 0 and only is None:
                 ensure_random_baseline(spec, task, progress)
             for group in spec.groups:
                 if only is not None and group.name != only[1]:

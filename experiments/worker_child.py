@@ -1,6 +1,7 @@
 """`python -m experiments.worker_child TASK GROUP WORD...`: one worker of `workers=N`
 (experiments/workers.py starts it): the piece TASK x GROUP of the sweep the words describe, on one
-device, with relayed progress lines and no report. It ends itself (SIGKILL) when the parent is
+device, with relayed progress lines and no report; GROUP `workers.BASELINE`: TASK's random-action
+baseline (parts/random__TASK.json). It ends itself (SIGKILL) when the parent is
 gone, killed or not: its work since the last checkpoint goes, as in a killed sweep, and the card is
 free for the rerun that resumes it."""
 
@@ -47,7 +48,7 @@ def main(argv: list[str]) -> int:
     from mmpo_jax.config import ConfigError
 
     from experiments import runner
-    from experiments.workers import pieces
+    from experiments.workers import BASELINE, pieces
 
     xla_flags.enable_loop_command_buffers()
     from experiments import sweep
@@ -57,12 +58,15 @@ def main(argv: list[str]) -> int:
     except ConfigError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
-    if (task, group) not in pieces(spec):
+    known = (task in spec.tasks) if group == BASELINE else ((task, group) in pieces(spec))
+    if not known:
         print(f"error: {task}/{group} is not a piece of this sweep; pieces: "
               + ", ".join(f"{t}/{g}" for t, g in pieces(spec)), file=sys.stderr)
         return 2
     spec.progress = "off" if spec.progress == "off" else "relay"
     spec.devices, spec.workers = 1, 1
+    if group == BASELINE:
+        return runner.run_baseline(spec, task)
     return runner.run_sweep(spec, only=(task, group))
 
 

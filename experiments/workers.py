@@ -3,7 +3,9 @@ side by side as worker processes on one GPU, into one run directory with one rep
 
 The parent starts up to N children `python -m experiments.worker_child TASK GROUP <the sweep's words>`
 for the pieces without parts/<task>__<group>.npz (each runs its piece by `runner.run_sweep(spec,
-only=...)`, with the task's random baseline when its group is the first), the next as one ends,
+only=...)`), the longest first, then one child per task without parts/random__<task>.json for its
+random-action baseline (GROUP `BASELINE`): those short programs run in the processes the shortest
+pieces free, so no piece waits for its task's baseline to compile. The next child starts as one ends,
 and relays their lines (tagged [task/group]; progress lines in place on a terminal, after a count
 of pieces done and running). Then `runner.finish` writes the report, as one process would. A
 failed or killed piece is named, the others go on, the parent exits non-zero, and the same
@@ -40,6 +42,7 @@ from experiments.spec import SweepSpec, UsageError
 from experiments.worker_child import PARENT_ENV
 
 MAX_AUTO = 8
+BASELINE = "@random"  # the GROUP of a task's random-action baseline piece (no group name starts with @)
 PIECE_STOP_ENV = "MMPO_SWEEP_STOP_PIECE"
 MEM_FRACTION_ENV = "XLA_PYTHON_CLIENT_MEM_FRACTION"
 CUDA_PLUGINS = ("jax_cuda12_plugin", "jax_cuda13_plugin")
@@ -50,6 +53,10 @@ CUDA_PLUGINS = ("jax_cuda12_plugin", "jax_cuda13_plugin")
 def pieces(spec: SweepSpec) -> list[tuple[str, str]]:
     """(task, group name) of every piece, in the order one process runs them."""
     return [(task, group.name) for task in spec.tasks for group in spec.groups]
+
+
+def baseline_path(spec: SweepSpec, task: str) -> str:
+    return os.path.join(spec.out, "parts", f"random__{task}.json")
 
 
 # Training seconds per piece relative to Reacher's, for ordering only: the plain `preset=table3.4` on
@@ -258,14 +265,17 @@ def run(spec: SweepSpec, count: int, environ=os.environ) -> int:
             progress.say(f"[{task}/{group}] already finished (parts/{task}__{group}.npz)")
         else:
             todo.append((task, group))
-    todo = longest_first(spec, todo)
+    baselines = [(task, BASELINE) for task in spec.tasks if not os.path.exists(baseline_path(spec, task))]
+    todo = longest_first(spec, todo) + baselines
     gpu = gpu_count(environ) > 0
     count = min(count, len(todo)) or 1
     mps, root, how = _start_mps(gpu, count, environ) if todo else (None, None, "")
     env = child_env(count, gpu, mps, environ)
     if todo:
         share = f", each with {MEM_FRACTION_ENV}={env[MEM_FRACTION_ENV]}" if gpu else ""
-        progress.say(f"workers: {len(todo)} piece(s) in {count} process(es) at a time{share}; {how}")
+        extra = f" and {len(baselines)} random-action baseline(s)" if baselines else ""
+        progress.say(f"workers: {len(todo) - len(baselines)} piece(s){extra} in {count} process(es) at a time"
+                     f"{share}; {how}")
     if spec.tensorboard:
         progress.say(f"live curves: tensorboard --logdir {os.path.join(spec.out, runner.tensorboard.SUBDIR)}")
     try:
@@ -282,7 +292,7 @@ def run(spec: SweepSpec, count: int, environ=os.environ) -> int:
         return 130
     if failed:
         return 2 if any(rc == 2 for _, rc, _ in failed) else 1
-    for task in spec.tasks:  # normally written by the task's first piece
+    for task in spec.tasks:  # normally written by the task's baseline piece
         runner.ensure_random_baseline(spec, task, progress)
     runner.finish(spec, progress, t_start, fresh)
     return 0

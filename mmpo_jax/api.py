@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import itertools
 import math
+import threading
 import time
 from typing import Any, Callable, NamedTuple, Sequence
 
@@ -203,14 +204,63 @@ def metric_names(program: GridProgram, state: Any) -> list[str]:
                                  state, program.hparams))
 
 
-def evaluate_state(program: GridProgram, state: Any) -> dict[str, np.ndarray]:
-    """The final-score protocol (`mmpo_jax.evaluate`) for every run -> {name: [r]}."""
+def _evaluate_fn(program: GridProgram) -> Callable:
     from mmpo_jax.evaluate import make_evaluate
 
-    ev = jax.jit(jax.vmap(make_evaluate(program.trainer.static, program.trainer.env)),
-                 in_shardings=(program.sharding, program.sharding), out_shardings=program.sharding)
-    out = jax.device_get(ev(state, to_device(program, seed_keys(program.seeds, 1))))
+    return jax.jit(jax.vmap(make_evaluate(program.trainer.static, program.trainer.env)),
+                   in_shardings=(program.sharding, program.sharding), out_shardings=program.sharding)
+
+
+def _eval_keys(program: GridProgram) -> jax.Array:
+    return to_device(program, seed_keys(program.seeds, 1))
+
+
+def compile_evaluation(program: GridProgram, state: Any) -> Any:
+    """The compiled final-score program for `program`'s runs; `state` may be abstract
+    (jax.ShapeDtypeStruct leaves with the runs sharding): nothing runs on the devices."""
+    return _evaluate_fn(program).lower(state, _abstract(_eval_keys(program))).compile()
+
+
+def evaluate_state(program: GridProgram, state: Any, compiled: Any = None) -> dict[str, np.ndarray]:
+    """The final-score protocol (`mmpo_jax.evaluate`) for every run -> {name: [r]}; `compiled`: the
+    program from `compile_evaluation` (else compiled here)."""
+    ev = compiled if compiled is not None else _evaluate_fn(program)
+    out = jax.device_get(ev(state, _eval_keys(program)))
     return {k: np.asarray(v, np.float32)[:len(program.runs)] for k, v in out.items()}
+
+
+def _abstract(tree: Any) -> Any:
+    return jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=x.sharding), tree)
+
+
+class _AheadCompile:
+    """The evaluation program compiled on a background thread while training runs on an accelerator
+    (XLA compiles without the GIL, the devices train meanwhile); on a CPU, where the compile would take
+    cores from training, `result` compiles it in place."""
+
+    def __init__(self, program: GridProgram, state: Any, background: bool | None = None):
+        self.program, self.abstract, self.thread, self.out = program, _abstract(state), None, {}
+        on_cpu = program.sharding.mesh.devices.flat[0].platform == "cpu"
+        self.background = not on_cpu if background is None else background
+
+    def start(self) -> None:
+        if self.thread is None and self.background:
+            def work():
+                try:
+                    self.out["compiled"] = compile_evaluation(self.program, self.abstract)
+                except Exception as err:  # raised again, in the caller's thread, by `result`
+                    self.out["error"] = err
+
+            self.thread = threading.Thread(target=work, name="compile-evaluation", daemon=True)
+            self.thread.start()
+
+    def result(self) -> Any:
+        if self.thread is None:
+            return compile_evaluation(self.program, self.abstract)
+        self.thread.join()
+        if "error" in self.out:
+            raise self.out["error"]
+        return self.out["compiled"]
 
 
 # --------------------------------------------------------------------------------------------- run
@@ -227,7 +277,9 @@ class RunOutput(NamedTuple):
 def run(program: GridProgram, chunk: int | None = None, *, restore: Callable | None = None,
         on_compile: Callable | None = None, on_chunk: Callable | None = None, evaluate: bool = True) -> RunOutput:
     """Train every run of `program` to `static.num_iterations`, `chunk` iterations per jitted call
-    (default: all at once), then evaluate the final policies.
+    (default: all at once), then evaluate the final policies. On an accelerator the evaluation program
+    compiles on a background thread once training's first chunk is compiled (`eval_s` then holds only
+    what is left of its compile, and the evaluation itself).
 
     restore(program, fresh_state) -> Resume | None: where to start (e.g. a checkpoint).
     on_compile(n, compiled, seconds): after a chunk length is compiled.
@@ -246,6 +298,7 @@ def run(program: GridProgram, chunk: int | None = None, *, restore: Callable | N
             chunks.append(resumed.metrics)
     chunk = chunk or n_total
     compiled: dict[int, Any] = {}
+    ahead = _AheadCompile(program, state) if evaluate else None
     while done < n_total:
         n = min(chunk, n_total - done)
         if n not in compiled:
@@ -255,6 +308,8 @@ def run(program: GridProgram, chunk: int | None = None, *, restore: Callable | N
             timing = timing._replace(compile_s=timing.compile_s + dt)
             if on_compile is not None:
                 on_compile(n, compiled[n], dt)
+            if ahead is not None:
+                ahead.start()
         t0 = time.perf_counter()
         state, m = compiled[n](state, program.hparams)
         m = {k: np.asarray(v, np.float32)[:r] for k, v in jax.device_get(m).items()}
@@ -265,7 +320,7 @@ def run(program: GridProgram, chunk: int | None = None, *, restore: Callable | N
             on_chunk(Chunk(done, n_total, state, m, timing))
     metrics = {k: np.concatenate([c[k] for c in chunks], axis=1) for k in chunks[0]} if chunks else {}
     t0 = time.perf_counter()
-    evaluation = evaluate_state(program, state) if evaluate else {}
+    evaluation = evaluate_state(program, state, ahead.result()) if evaluate else {}
     return RunOutput(state, metrics, evaluation, timing, time.perf_counter() - t0)
 
 

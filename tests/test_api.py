@@ -78,3 +78,21 @@ def test_train_grid_shapes_callbacks_and_the_sweeps_results(tmp_path):
         np.testing.assert_array_equal(m[f"point_mass/mmpo/{k}"], v, err_msg=k)
     (g,) = json.load(open(os.path.join(out, "results.json")))["groups"]
     np.testing.assert_array_equal(np.array(g["sampled"], np.float32), res.evaluation["sampled_return"])
+
+
+def test_evaluation_compiled_on_a_background_thread_scores_the_same():
+    """`api.run` compiles the evaluation on a thread while an accelerator trains (`_AheadCompile`):
+    forced on here, that program scores the runs exactly as the one compiled in place, from the
+    abstract (shape, dtype, sharding) state alone; a CPU program compiles it in place."""
+    static = config.default_static("mmpo", "point_mass", **STATIC)
+    program = api.plan(static, [config.default_hparams("mmpo").to_dict()], [0, 1])
+    state = api.init_state(program)
+    ahead = api._AheadCompile(program, state, background=True)
+    ahead.start()
+    assert ahead.thread is not None
+    got = api.evaluate_state(program, state, ahead.result())
+    want = api.evaluate_state(program, state)
+    assert sorted(got) == sorted(want) and "sampled_return" in got
+    for k in want:
+        np.testing.assert_array_equal(got[k], want[k], err_msg=k)
+    assert api._AheadCompile(program, state).background is False  # this process computes on the CPU

@@ -124,6 +124,8 @@ def test_child_refuses_a_piece_not_in_the_sweep(tmp_path, monkeypatch, capsys):
     assert worker_child.main(["point_mass", "trpo", *TINY, "out=never"]) == 2
     assert "point_mass/trpo is not a piece of this sweep; pieces: point_mass/mmpo, point_mass/ppo" in \
         capsys.readouterr().err
+    assert worker_child.main(["hopper", workers.BASELINE, *TINY, "out=never"]) == 2  # not a task of it
+    assert "hopper/@random is not a piece of this sweep" in capsys.readouterr().err
     assert os.listdir(tmp_path) == []
 
 
@@ -259,11 +261,14 @@ def test_two_workers_equal_one_process(cli, reference):
     p = cli(["out=two", "workers=2"])
     assert p.returncode == 0, p.stdout[-2000:] + p.stderr[-3000:]
     out = p.stdout
-    assert "workers: 2 piece(s) in 2 process(es) at a time; plain processes (no GPU)" in out
+    assert ("workers: 2 piece(s) and 1 random-action baseline(s) in 2 process(es) at a time; "
+            "plain processes (no GPU)") in out
     for tag in ("point_mass/mmpo", "point_mass/ppo"):  # both workers' lines on the parent's console
         assert f"[{tag}] 512/512 steps per run (100%)" in out and f"[{tag}] done: 4 iterations" in out
     assert runner.RELAY_MARK not in out
-    assert out.count("random-action baseline") == 1 and "total wall time" in out
+    assert out.count("random-action baseline:") == 1 and "total wall time" in out
+    # the baseline is a piece of its own, queued after the training pieces: it starts once one ends
+    assert out.index("random-action baseline:") > out.index("done: 4 iterations")
     two = cli.root / "two"
     assert _files(two) == _files(reference)
     _same_results(reference, two)
