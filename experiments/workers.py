@@ -80,6 +80,14 @@ def longest_first(spec: SweepSpec, todo: list[tuple[str, str]]) -> list[tuple[st
     return sorted(todo, key=lambda piece: -cost(piece))  # sorted is stable: ties keep their order
 
 
+def missing_baselines(spec: SweepSpec) -> list[tuple[str, str]]:
+    """(task, BASELINE) for each task without parts/random__<task>.json, the shortest task first:
+    short pieces end first, and a task enters a partial report (`report --partial`) once its
+    baseline exists."""
+    shortest = dict.fromkeys(t for t, _ in reversed(longest_first(spec, pieces(spec))))
+    return [(task, BASELINE) for task in shortest if not os.path.exists(baseline_path(spec, task))]
+
+
 def gpu_count(environ=os.environ) -> int:
     """GPUs JAX would use, found without starting a JAX backend (which would take GPU memory from
     the workers): 0 when JAX_PLATFORMS excludes CUDA or no JAX CUDA plugin is installed, else the
@@ -265,7 +273,7 @@ def run(spec: SweepSpec, count: int, environ=os.environ) -> int:
             progress.say(f"[{task}/{group}] already finished (parts/{task}__{group}.npz)")
         else:
             todo.append((task, group))
-    baselines = [(task, BASELINE) for task in spec.tasks if not os.path.exists(baseline_path(spec, task))]
+    baselines = missing_baselines(spec)
     todo = longest_first(spec, todo) + baselines
     gpu = gpu_count(environ) > 0
     count = min(count, len(todo)) or 1

@@ -20,12 +20,12 @@ def _raw_doc(card, rows):
 def _raw_row(task, batch, sps, **over):
     return {"task": task, "batch": batch, "ls_iterations": 8, "solver_iterations": None, "disable": "none",
             "steps_per_s": sps, "step_latency_ms": batch * 1e3 / sps, "compile_s_est": 20.0,
-            "first_call_s": 0.3, **over}
+            "first_call_s": 0.3, "resets": "lazy", **over}
 
 
 def _train_row(raw, train, when, **over):
     return {"batch": 192, "raw_sps": raw, "train_sps": train, "ratio": train / raw, "compile_s": 30.0,
-            "step_latency_ms": 5.0, "measured_at": when, **over}
+            "step_latency_ms": 5.0, "measured_at": when, "resets": "lazy", **over}
 
 
 def _throughput_doc(card, **sections):
@@ -146,6 +146,19 @@ def test_lever_files_and_older_raw_rows_do_not_replace_defaults():
     out = latest.collect([("on.json", on), ("off.json", off), ("new.json", new), ("old.json", old)])
     assert out["tasks"]["hopper"]["train_sps"] == 900.0 and "off.json" in out["skipped_sources"][0]
     assert out["raw"]["hopper"]["1"]["sps"] == 300.0  # the newer measurement, whatever the order
+
+
+def test_rows_with_every_step_resets_are_not_the_default():
+    """Lazy resets are the default: a row measured with resets=always, or recording none (measured
+    before lazy resets), is not taken, even when newer."""
+    always = _throughput_doc(H100, train={"hopper": _train_row(1000.0, 990.0, "2026-12-16T00:00:00", resets="always")})
+    before = _throughput_doc(H100, train={"hopper": _train_row(1000.0, 980.0, "2026-12-17T00:00:00")})
+    before["train"]["hopper"].pop("resets")
+    lazy = _throughput_doc(H100, train={"hopper": _train_row(1000.0, 900.0, "2026-12-14T00:00:00")})
+    raw = _raw_doc(H100, [_raw_row("hopper", 1, 300.0, device_window=[20.0, 21.0], resets="always"),
+                          _raw_row("hopper", 1, 200.0, device_window=[10.0, 11.0])])
+    out = latest.collect([("a.json", always), ("b.json", before), ("l.json", lazy), ("r.json", raw)])
+    assert out["tasks"]["hopper"]["train_sps"] == 900.0 and out["raw"]["hopper"]["1"]["sps"] == 200.0
 
 
 def test_capped_tasks_count_only_rows_at_their_cap():

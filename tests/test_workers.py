@@ -92,6 +92,19 @@ def test_the_longest_pieces_start_first():
     assert task == "halfcheetah" and num_envs[group] == 1  # 1e6 sequential steps per run, not 62,500
 
 
+def test_baselines_queue_shortest_task_first_and_only_where_missing(tmp_path):
+    """The random-action baseline pieces, queued after the training pieces: one per task, the
+    shortest task's first (its pieces end first), none for a task whose baseline file exists."""
+    spec = sweep.parse(["preset=fig3.6", f"out={tmp_path}"])
+    queue = workers.missing_baselines(spec)
+    assert [t for t, _ in queue] == ["reacher", "inverted_pendulum", "swimmer", "inverted_double_pendulum",
+                                     "hopper", "walker2d", "halfcheetah"]
+    assert {g for _, g in queue} == {workers.BASELINE}
+    os.makedirs(tmp_path / "parts")
+    (tmp_path / "parts" / "random__swimmer.json").write_text("{}")
+    assert "swimmer" not in [t for t, _ in workers.missing_baselines(spec)]
+
+
 def test_child_env_shares_the_gpu_memory():
     env = workers.child_env(4, True, {"CUDA_MPS_PIPE_DIRECTORY": "/tmp/p"}, {workers.PIECE_STOP_ENV: "a/b=1"})
     assert env[workers.MEM_FRACTION_ENV] == "0.225" and env["CUDA_MPS_PIPE_DIRECTORY"] == "/tmp/p"

@@ -6,7 +6,8 @@
 
 Reads every `experiments.bench` results file under the given folders (`<card>-throughput.json` of
 the train / brax_ppo / table3_4 modes, `<card>-<date>.json` of the raw mode) and keeps, per task and
-section, the newest error-free entry measured at the library's defaults:
+section, the newest error-free entry measured at the library's defaults (solver settings, integrator,
+command buffers, lazy resets: a raw or train row that records no `resets` reset every step):
 
     device, date, jax_version, sources
     tasks.<task>: batch, raw_sps, train_sps, ratio, compile_s, step_latency_ms (+ first-call times)
@@ -106,10 +107,17 @@ def envs_names():
     return NAMES
 
 
+def _lazy_resets(row) -> bool:
+    """The row's env batch reset lazily (`Env.step_batch`'s default, what training on one device
+    does); a row that records no `resets` reset every step (the only way before lazy resets)."""
+    return row.get("resets", "always") == "lazy"
+
+
 def _raw_default(row) -> bool:
-    """A raw row at the library's defaults: envs' line search and solver iterations, nothing off."""
+    """A raw row at the library's defaults: envs' line search and solver iterations, nothing off,
+    lazy resets."""
     from_default = _default_solver(row.get("task"), row) and row.get("disable", "none") == "none"
-    return from_default and row.get("ls_iterations") in (8, None) and "error" not in row
+    return from_default and row.get("ls_iterations") in (8, None) and "error" not in row and _lazy_resets(row)
 
 
 def _default_flags(doc) -> bool:
@@ -154,7 +162,7 @@ def collect(docs, device=None):
             continue
         for task, row in (doc.get("train") or {}).items():
             if ("error" in row or "train_sps" not in row or row.get("learner_unroll", 1) != 1
-                    or not _default_solver(task, row)):
+                    or not _default_solver(task, row) or not _lazy_resets(row)):
                 continue  # failed, or a lever's measurement (not the library's default)
             entry = {k: row[k] for k in TASK_KEYS if k in row}
             if all(dict(row, task=task).get(k) == v for k, v in DEFAULT_SHAPE.items()):
