@@ -14,6 +14,15 @@ import threading
 import time
 
 PARENT_ENV = "MMPO_SWEEP_PARENT"  # the parent's pid (experiments.workers sets it)
+NICE_ENV = "MMPO_WORKER_NICE"  # the CPU niceness the worker adds to its own (experiments.workers sets it)
+
+
+def lower_priority(environ=os.environ) -> int:
+    """Add environ[NICE_ENV] (an integer >= 0; absent: 0) to this process' CPU niceness; returns the
+    niceness now. The parent gives each worker its start rank, so where the workers' programs compile
+    at once on the host's cores, the longest piece (started first) compiles fastest."""
+    inc = int(environ.get(NICE_ENV) or 0)
+    return os.nice(inc) if inc > 0 else os.nice(0)
 
 
 def watch_parent(parent: int, poll_s: float = 0.5) -> threading.Thread:
@@ -40,6 +49,7 @@ def accept_interrupts() -> None:
 def main(argv: list[str]) -> int:
     """Run one piece; exit status 2 for words that do not parse or a piece the sweep does not have."""
     accept_interrupts()
+    lower_priority()
     task, group, words = argv[0], argv[1], argv[2:]
     if os.environ.get(PARENT_ENV, "").isdigit():
         watch_parent(int(os.environ[PARENT_ENV]))

@@ -17,6 +17,9 @@ client (or the daemon of CUDA_MPS_PIPE_DIRECTORY where set and a JAX client comp
 else as plain processes.
 `workers=auto`: one per piece (at most MAX_AUTO) where the runs use one GPU (one visible, or
 devices=1), else 1 (CPU, several GPUs sharded over, several hosts).
+Each worker runs at a CPU niceness of its start rank (0 for the longest piece, at most MAX_NICE):
+the pieces' programs compile at the same time on the host's cores, and the piece that sets the
+sweep's length gets the largest share.
 
 Test hook: MMPO_SWEEP_STOP_PIECE=TASK/GROUP=N (or N:kill) gives that piece's child alone
 runner's MMPO_SWEEP_STOP_AFTER_CHUNKS=N (N:kill).
@@ -39,9 +42,10 @@ from mmpo_jax import sharding
 
 from experiments import interrupts, runner
 from experiments.spec import SweepSpec, UsageError
-from experiments.worker_child import PARENT_ENV
+from experiments.worker_child import NICE_ENV, PARENT_ENV
 
 MAX_AUTO = 8
+MAX_NICE = 10  # the niceness of the workers started last (each worker: its start rank, at most this)
 BASELINE = "@random"  # the GROUP of a task's random-action baseline piece (no group name starts with @)
 PIECE_STOP_ENV = "MMPO_SWEEP_STOP_PIECE"
 MEM_FRACTION_ENV = "XLA_PYTHON_CLIENT_MEM_FRACTION"
@@ -312,7 +316,7 @@ def _schedule(spec, todo, count, env, console, environ) -> tuple[list[tuple[str,
     Ctrl-C or SIGTERM: SIGINT to every worker (each finishes and checkpoints its chunk in flight,
     then stops) and no new ones; a second one: SIGKILL."""
     stop_hook = _piece_stop(environ)
-    pending, running, failed, signals = list(todo), [], [], 0
+    pending, running, failed, signals, started = list(todo), [], [], 0, 0
     main_thread = threading.current_thread() is threading.main_thread()
     old = signal.signal(signal.SIGTERM, interrupts.raise_interrupt) if main_thread else None
     try:
@@ -320,10 +324,11 @@ def _schedule(spec, todo, count, env, console, environ) -> tuple[list[tuple[str,
             try:
                 while pending and len(running) < count and not signals:
                     task, group = pending.pop(0)
-                    child = dict(env, **{PARENT_ENV: str(os.getpid())})
+                    child = dict(env, **{PARENT_ENV: str(os.getpid()), NICE_ENV: str(min(started, MAX_NICE))})
                     if stop_hook and stop_hook[0] == f"{task}/{group}":
                         child[runner.STOP_ENV] = stop_hook[1]
                     running.append(Worker(spec, task, group, child, console))
+                    started += 1
                     console.running = len(running)
                 for w in [w for w in running if w.finished()]:
                     running.remove(w)

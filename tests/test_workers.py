@@ -152,7 +152,7 @@ def test_interrupt_reaches_every_worker_and_starts_no_more(monkeypatch, capsys):
 
     class Sleeper:  # a worker that waits until interrupted, then exits as a sweep does (130)
         def __init__(self, spec, task, group, env, console):
-            self.tag = f"{task}/{group}"
+            self.tag, self.nice = f"{task}/{group}", env[worker_child.NICE_ENV]
             code = ("import time\nfrom experiments.worker_child import accept_interrupts\naccept_interrupts()\n"
                     "try:\n    time.sleep(120)\nexcept KeyboardInterrupt:\n    raise SystemExit(130)")
             self.proc = subprocess.Popen([sys.executable, "-c", code])
@@ -180,6 +180,7 @@ def test_interrupt_reaches_every_worker_and_starts_no_more(monkeypatch, capsys):
     timer.join()
     assert interrupted and failed == [] and time.perf_counter() - t0 < 60
     assert [w.tag for w in started] == ["point_mass/mmpo", "point_mass/ppo"]  # the third never started
+    assert [w.nice for w in started] == ["0", "1"]  # each worker's niceness: its start rank
     assert [w.proc.returncode for w in started] == [130, 130]
 
 
@@ -330,3 +331,12 @@ def test_a_worker_accepts_sigint_when_started_with_it_ignored():
     without = subprocess.run([sys.executable, "-c", code.replace("accept_interrupts()\n", "")],
                              preexec_fn=ignored, timeout=60)
     assert without.returncode == 1  # the ignored SIGINT is what the worker has to undo
+
+
+def test_worker_lowers_its_cpu_priority_by_its_rank():
+    """`worker_child.lower_priority` adds NICE_ENV to the process' niceness (in a child: a test
+    process must keep its own)."""
+    code = ("import os\nfrom experiments.worker_child import lower_priority\nbase = os.nice(0)\n"
+            "print(lower_priority({'MMPO_WORKER_NICE': '3'}) - base, lower_priority({}) - base)")
+    p = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60, check=True)
+    assert p.stdout.split() == ["3", "3"]
