@@ -1,7 +1,8 @@
 """Environments: the seven thesis tasks (Table 3.2) on brax's MJX backend, plus a toy.
 
 Every task is wrapped in one `Env` type with the same pure interface, for ONE environment
-(vmap outside; rollouts are time-major [T, N] by `jax.lax.scan` of `jax.vmap(env.step)`):
+(vmap outside; rollouts are time-major [T, N] by `jax.lax.scan` of `env.step_batch`, vmap(env.step)
+in effect):
 
     env = make("hopper")                     # or make("hopper", episode_length=20, ls_iterations=None)
     state = env.reset(key)                   # EnvState(inner, obs [obs_size], steps, key)
@@ -22,7 +23,8 @@ Conventions:
   A whole batch stepped by `step_batch(..., resets="lazy")` (what training uses on one device)
   computes the batch's resets only in steps where some episode ended (one `lax.cond` on the batch's
   `any(done)`, outside the per-env vmap), with the same results as `vmap(step)`: a reset costs about
-  one physics step, so most steps of tasks that seldom terminate skip a fifth of their physics.
+  one physics step, and a control step is 2-5 of them, so most steps of tasks that seldom terminate
+  skip a sixth to a third of their physics.
   "always" is `vmap(step)` (no batch-wide predicate: a program split over several devices keeps
   its runs free of cross-device communication); "none" never resets (evaluation, which scores
   each env's first episode only).

@@ -1,4 +1,5 @@
-"""Raw stepping: env steps/s of a jitted `lax.scan` of `vmap(env.step)` with random actions.
+"""Raw stepping: env steps/s of a jitted `lax.scan` of `env.step_batch` (the `resets` flag: lazy,
+as training on one device, or always, vmap(env.step)) with random actions.
 
 Per task, solver setting and batch size, the runner is lowered and compiled from abstract shapes
 (`lower().compile()` timed as compile_s), then one first call and `repeats` steady calls run from
