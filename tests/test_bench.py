@@ -198,7 +198,7 @@ def test_train_rates_ratio_and_env_share():
 def _train_entry(**over):
     return {"algo": "mmpo", "runs": 2, "num_envs": 4, "batch": 8, "raw_sps": 1000.0, "train_sps": 848.0,
             "ratio": 0.848, "step_latency_ms": 2.0, "compile_s": 30.0, "raw_compile_s": 5.0,
-            "solver_iterations": "default", "ls_iterations": 8, "learner_unroll": 1, **over}
+            "solver_iterations": "default", "ls_iterations": 8, "learner_unroll": 1, "resets": "lazy", **over}
 
 
 def test_throughput_markdown_tables():
@@ -242,7 +242,7 @@ def test_results_doc_merges_invocations_and_writes_latest(tmp_path):
     assert "| point_mass | mmpo |" in open(os.path.join(out, "cpu-throughput.md")).read()
     rec = results.Recorder(out, "raw", _flags(mode="raw"), "cpu", raw.raw_table)
     rec.add(dict(task="hopper", batch=1, ls_iterations=8, solver_iterations="default", disable="none",
-                 opt={"iterations": 4}, **raw.raw_rates(1, 10, 1.0, [0.01])))
+                 resets="lazy", opt={"iterations": 4}, **raw.raw_rates(1, 10, 1.0, [0.01])))
     with open(rec.json_path) as f:
         assert json.load(f)["results"][0]["steps_per_s"] == pytest.approx(1000.0)
     with open(os.path.join(out, "latest.json")) as f:
