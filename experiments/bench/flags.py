@@ -95,7 +95,7 @@ COMPARE_MODES = ("solver", "cholesky", "integrator", "contacts")
 RAW_ACTIONS = ("uniform", "normal")
 FLAG_CHOICES = {"async_copies": ("0", "1"), "command_buffers": ("0", "1"), "raw_actions": RAW_ACTIONS,
                 "solver_actions": ("uniform", "policy"), "order": ("batch_outer", "task_outer"),
-                "cholesky": ("default", *envs.CHOLESKY_CHOICES), "resets": ("lazy", "always")}
+                "cholesky": ("default", *envs.CHOLESKY_CHOICES), "resets": tuple(r for r in envs.RESETS if r != "none")}
 """Flags with a fixed set of values; `parse_flags` rejects any other, naming the choices."""
 
 
