@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import itertools
 import math
+import os
 import threading
 import time
 from typing import Any, Callable, NamedTuple, Sequence
@@ -233,34 +234,88 @@ def _abstract(tree: Any) -> Any:
     return jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=x.sharding), tree)
 
 
-class _AheadCompile:
-    """The evaluation program compiled on a background thread while training runs on an accelerator
-    (XLA compiles without the GIL, the devices train meanwhile); on a CPU, where the compile would take
-    cores from training, `result` compiles it in place."""
+def abstract_state(program: GridProgram) -> Any:
+    """The shapes, dtypes and sharding of `init_state(program)`, computed without running it (what
+    a program needs to compile against before the state exists)."""
+    keys = sharding.pad(seed_keys(program.seeds, 0), program.num_devices)
+    shapes = jax.eval_shape(jax.vmap(program.trainer.init), program.hparams, keys)
+    return jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=program.sharding,
+                                                       weak_type=x.weak_type), shapes)
 
-    def __init__(self, program: GridProgram, state: Any, background: bool | None = None):
-        self.program, self.abstract, self.thread, self.out = program, _abstract(state), None, {}
-        on_cpu = program.sharding.mesh.devices.flat[0].platform == "cpu"
-        self.background = not on_cpu if background is None else background
 
-    def start(self) -> None:
-        if self.thread is None and self.background:
-            def work():
-                try:
-                    self.out["compiled"] = compile_evaluation(self.program, self.abstract)
-                except Exception as err:  # raised again, in the caller's thread, by `result`
-                    self.out["error"] = err
+LOW_PRIORITY_NICE = 19
+"""The CPU niceness of a compile that may wait for others (the evaluation's, compiled ahead): on a
+Linux host shared by several worker processes it takes only the cores the training compiles leave."""
 
-            self.thread = threading.Thread(target=work, name="compile-evaluation", daemon=True)
-            self.thread.start()
 
-    def result(self) -> Any:
-        if self.thread is None:
-            return compile_evaluation(self.program, self.abstract)
+class _Background:
+    """`work()` on a daemon thread (XLA compiles without the GIL); `result()` joins it, raises its
+    error in the caller's thread, and returns its value and its own duration in seconds. With `nice`
+    the thread first lowers its own CPU priority to that niceness (Linux: per thread; elsewhere a
+    no-op)."""
+
+    def __init__(self, work: Callable[[], Any], name: str, nice: int | None = None):
+        self.out: dict[str, Any] = {}
+
+        def target():
+            if nice is not None:
+                _lower_thread_priority(nice)
+            t0 = time.perf_counter()
+            try:
+                self.out["value"] = work()
+            except BaseException as err:  # raised again, in the caller's thread, by `result`
+                self.out["error"] = err
+            self.out["seconds"] = time.perf_counter() - t0
+
+        self.thread = threading.Thread(target=target, name=name, daemon=True)
+        self.thread.start()
+
+    def result(self) -> tuple[Any, float]:
         self.thread.join()
         if "error" in self.out:
             raise self.out["error"]
-        return self.out["compiled"]
+        return self.out["value"], self.out["seconds"]
+
+
+def _lower_thread_priority(nice: int) -> None:
+    """Raise the calling thread's niceness to `nice` (never lower it); ignored where the OS has no
+    per-thread priorities or refuses."""
+    try:
+        tid = threading.get_native_id()
+        if os.getpriority(os.PRIO_PROCESS, tid) < nice:
+            os.setpriority(os.PRIO_PROCESS, tid, nice)
+    except (AttributeError, OSError):
+        pass
+
+
+class _AheadCompile:
+    """The evaluation program compiled on a background thread at the lowest CPU priority while
+    training runs on an accelerator (the devices train meanwhile); on a CPU, where the compile would
+    take cores from training, `result` compiles it in place."""
+
+    def __init__(self, program: GridProgram, state: Any, background: bool | None = None):
+        self.program, self.abstract, self.job = program, _abstract(state), None
+        on_cpu = program.sharding.mesh.devices.flat[0].platform == "cpu"
+        self.background = not on_cpu if background is None else background
+
+    @property
+    def thread(self) -> threading.Thread | None:
+        return None if self.job is None else self.job.thread
+
+    def start(self) -> None:
+        if self.job is None and self.background:
+            self.job = _Background(lambda: compile_evaluation(self.program, self.abstract), "compile-evaluation",
+                                   nice=LOW_PRIORITY_NICE)
+
+    def result(self) -> Any:
+        if self.job is None:
+            return compile_evaluation(self.program, self.abstract)
+        return self.job.result()[0]
+
+
+def _compile_chunk(program: GridProgram, n: int, state: Any) -> Any:
+    """The compiled call of `n` iterations; `state` may be abstract (`abstract_state`)."""
+    return _chunk_fn(program, n).lower(state, program.hparams).compile()
 
 
 # --------------------------------------------------------------------------------------------- run
@@ -277,9 +332,11 @@ class RunOutput(NamedTuple):
 def run(program: GridProgram, chunk: int | None = None, *, restore: Callable | None = None,
         on_compile: Callable | None = None, on_chunk: Callable | None = None, evaluate: bool = True) -> RunOutput:
     """Train every run of `program` to `static.num_iterations`, `chunk` iterations per jitted call
-    (default: all at once), then evaluate the final policies. On an accelerator the evaluation program
-    compiles on a background thread once training's first chunk is compiled (`eval_s` then holds only
-    what is left of its compile, and the evaluation itself).
+    (default: all at once), then evaluate the final policies. The first chunk compiles on a background
+    thread while the fresh state is built and `restore` reads a checkpoint (its compile time, reported
+    to `on_compile` and in `timing`, is the compile's own). On an accelerator the evaluation program
+    compiles on a background thread, at the lowest CPU priority, once training's first chunk is
+    compiled (`eval_s` then holds only what is left of its compile, and the evaluation itself).
 
     restore(program, fresh_state) -> Resume | None: where to start (e.g. a checkpoint).
     on_compile(n, compiled, seconds): after a chunk length is compiled.
@@ -289,35 +346,49 @@ def run(program: GridProgram, chunk: int | None = None, *, restore: Callable | N
     """
     n_total = program.trainer.static.num_iterations
     r = len(program.runs)
-    state = init_state(program)
-    done, timing, chunks = 0, Timing(), []
-    if restore is not None:
-        resumed = restore(program, state)
-        if resumed is not None:
-            done, state, timing = resumed.done, resumed.state, resumed.timing
-            chunks.append(resumed.metrics)
     chunk = chunk or n_total
-    compiled: dict[int, Any] = {}
-    ahead = _AheadCompile(program, state) if evaluate else None
-    while done < n_total:
-        n = min(chunk, n_total - done)
-        if n not in compiled:
+    # the first chunk compiles against the state's shapes while the state itself is built (its own
+    # program: the env batch's reset, the networks' init) and any checkpoint is read
+    first = _Background(lambda: _compile_chunk(program, chunk, abstract_state(program)), "compile-chunk")
+    ahead = None
+    try:
+        state = init_state(program)
+        done, timing, chunks = 0, Timing(), []
+        if restore is not None:
+            resumed = restore(program, state)
+            if resumed is not None:
+                done, state, timing = resumed.done, resumed.state, resumed.timing
+                chunks.append(resumed.metrics)
+        compiled: dict[int, Any] = {}
+        ahead = _AheadCompile(program, state) if evaluate else None
+        while done < n_total:
+            n = min(chunk, n_total - done)
+            if n not in compiled:
+                if n == chunk and first is not None:
+                    compiled[n], dt = first.result()  # dt: the compile's own seconds, overlap included
+                    first = None
+                else:
+                    t0 = time.perf_counter()
+                    compiled[n] = _compile_chunk(program, n, state)
+                    dt = time.perf_counter() - t0
+                timing = timing._replace(compile_s=timing.compile_s + dt)
+                if on_compile is not None:
+                    on_compile(n, compiled[n], dt)
+                if ahead is not None:
+                    ahead.start()
             t0 = time.perf_counter()
-            compiled[n] = _chunk_fn(program, n).lower(state, program.hparams).compile()
-            dt = time.perf_counter() - t0
-            timing = timing._replace(compile_s=timing.compile_s + dt)
-            if on_compile is not None:
-                on_compile(n, compiled[n], dt)
-            if ahead is not None:
-                ahead.start()
-        t0 = time.perf_counter()
-        state, m = compiled[n](state, program.hparams)
-        m = {k: np.asarray(v, np.float32)[:r] for k, v in jax.device_get(m).items()}
-        timing = timing._replace(run_s=timing.run_s + time.perf_counter() - t0, run_iters=timing.run_iters + n)
-        done += n
-        chunks.append(m)
-        if on_chunk is not None:
-            on_chunk(Chunk(done, n_total, state, m, timing))
+            state, m = compiled[n](state, program.hparams)
+            m = {k: np.asarray(v, np.float32)[:r] for k, v in jax.device_get(m).items()}
+            timing = timing._replace(run_s=timing.run_s + time.perf_counter() - t0, run_iters=timing.run_iters + n)
+            done += n
+            chunks.append(m)
+            if on_chunk is not None:
+                on_chunk(Chunk(done, n_total, state, m, timing))
+    finally:  # the first chunk's compile unused (restored at the end of training), or an error or interrupt
+        # came first: a compile still running when the interpreter exits aborts it, so wait it out
+        for job in (first, ahead and ahead.job):
+            if job is not None:
+                job.thread.join()
     metrics = {k: np.concatenate([c[k] for c in chunks], axis=1) for k in chunks[0]} if chunks else {}
     t0 = time.perf_counter()
     evaluation = evaluate_state(program, state, ahead.result()) if evaluate else {}

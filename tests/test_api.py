@@ -80,6 +80,42 @@ def test_train_grid_shapes_callbacks_and_the_sweeps_results(tmp_path):
     np.testing.assert_array_equal(np.array(g["sampled"], np.float32), res.evaluation["sampled_return"])
 
 
+def test_first_chunk_compiled_from_the_abstract_state_trains_the_same():
+    """`api.run` compiles its first chunk against `abstract_state` while `init_state` builds the state:
+    the shapes, dtypes and sharding are init_state's, and that program trains the runs bit for bit as
+    the one compiled against the concrete state."""
+    static = config.default_static("mmpo", "point_mass", **STATIC)
+    program = api.plan(static, [config.default_hparams("mmpo").to_dict()], [0, 1])
+    abstract, state = api.abstract_state(program), api.init_state(program)
+    desc = lambda t: jax.tree.map(lambda x: (x.shape, x.dtype, x.weak_type, x.sharding), t)  # noqa: E731
+    assert desc(abstract) == desc(api._abstract(state))
+    got = api._compile_chunk(program, 2, abstract)(state, program.hparams)
+    want = api._compile_chunk(program, 2, state)(state, program.hparams)
+    for g, w in zip(jax.tree.leaves(got), jax.tree.leaves(want)):
+        np.testing.assert_array_equal(np.asarray(g), np.asarray(w))
+
+
+def test_background_compile_thread_lowers_only_its_own_priority():
+    """The evaluation compiles ahead at `LOW_PRIORITY_NICE` (the training compiles of other workers
+    go first; per-thread priorities are Linux's, elsewhere nothing changes); the caller's priority
+    stays; an error in the work is raised by `result`."""
+    import sys
+    import threading
+
+    here = os.getpriority(os.PRIO_PROCESS, threading.get_native_id())
+    job = api._Background(lambda: os.getpriority(os.PRIO_PROCESS, threading.get_native_id()), "t",
+                          nice=api.LOW_PRIORITY_NICE)
+    nice, seconds = job.result()
+    assert nice == (max(here, api.LOW_PRIORITY_NICE) if sys.platform.startswith("linux") else here) and seconds >= 0
+    assert os.getpriority(os.PRIO_PROCESS, threading.get_native_id()) == here
+
+    def fail():
+        raise ValueError("bad")
+
+    with pytest.raises(ValueError, match="bad"):
+        api._Background(fail, "t").result()
+
+
 def test_evaluation_compiled_on_a_background_thread_scores_the_same():
     """`api.run` compiles the evaluation on a thread while an accelerator trains (`_AheadCompile`):
     forced on here, that program scores the runs exactly as the one compiled in place, from the
