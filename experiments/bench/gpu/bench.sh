@@ -9,7 +9,7 @@
 #   t34    experiments.bench table3_4: the Table 3.4 protocol with PRESETS queued behind it, 7 sweeps at
 #          a time under MPS, T34_SECONDS (600) at most; run folders in .t34/runs (a later run resumes them)
 # Results go to $OUT (default ./bench-out): one folder per phase with its JSON, markdown and log, and
-# $OUT/latest.json summarising them (experiments.bench.latest). Time limits per phase: RAW_S (175),
+# $OUT/latest.json summarising them (experiments.bench.latest), and all of it in $OUT/bench.tgz. Time limits per phase: RAW_S (175),
 # TRAIN_S (300), PPO_S (200); TASKS (all seven) limits raw and train.
 set -u
 OUT=${OUT:-$PWD/bench-out}
@@ -37,3 +37,5 @@ case ",$1," in *,t34,*) phase t34
     num_envs=16 seeds=6 total_steps=1e6 runs_dir=.t34/runs out="$OUT/table3_4" max_seconds="$T34_S" \
     hard_seconds=$(( T34_S + 30 )) 2>&1 | tee "$OUT/table3_4.log" | grep -E "table3_4|wrote|Error";; esac
 python3 -m experiments.bench.latest "$OUT" out="$OUT" | tail -30
+# every phase folder in one file as well (a machine that returns only a few files keeps them all)
+(cd "$OUT" && tar czf bench.tgz --exclude='.procs*' --exclude=bench.tgz -- *)
