@@ -415,8 +415,10 @@ def _jobs(spec: SweepSpec):
 
 
 def ensure_random_baseline(spec: SweepSpec, task: str, progress: Progress) -> None:
-    """parts/random__<task>.json, computed unless it exists."""
-    rpath = os.path.join(spec.out, "parts", f"random__{task}.json")
+    """parts/random__<task>.json (`rundir.random_path`), computed unless it exists."""
+    from experiments import rundir
+
+    rpath = rundir.random_path(spec.out, task)
     if os.path.exists(rpath):
         return
     t0 = time.perf_counter()

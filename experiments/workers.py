@@ -40,7 +40,7 @@ import time
 
 from mmpo_jax import sharding
 
-from experiments import interrupts, runner
+from experiments import interrupts, rundir, runner
 from experiments.spec import SweepSpec, UsageError
 from experiments.worker_child import NICE_ENV, PARENT_ENV
 
@@ -57,10 +57,6 @@ CUDA_PLUGINS = ("jax_cuda12_plugin", "jax_cuda13_plugin")
 def pieces(spec: SweepSpec) -> list[tuple[str, str]]:
     """(task, group name) of every piece, in the order one process runs them."""
     return [(task, group.name) for task in spec.tasks for group in spec.groups]
-
-
-def baseline_path(spec: SweepSpec, task: str) -> str:
-    return os.path.join(spec.out, "parts", f"random__{task}.json")
 
 
 # Training seconds per piece relative to Reacher's, for ordering only: the plain `preset=table3.4` on
@@ -89,7 +85,7 @@ def missing_baselines(spec: SweepSpec) -> list[tuple[str, str]]:
     short pieces end first, and a task enters a partial report (`report --partial`) once its
     baseline exists."""
     shortest = dict.fromkeys(t for t, _ in reversed(longest_first(spec, pieces(spec))))
-    return [(task, BASELINE) for task in shortest if not os.path.exists(baseline_path(spec, task))]
+    return [(task, BASELINE) for task in shortest if not os.path.exists(rundir.random_path(spec.out, task))]
 
 
 def gpu_count(environ=os.environ) -> int:
