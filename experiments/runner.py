@@ -223,20 +223,21 @@ def env_identity(env) -> dict:
 
 
 def run_job(spec: SweepSpec, task: str, group, runs: range, ck_dir: str, progress: Progress, stop: dict,
-            devices: list) -> dict:
+            devices: list, tag: str | None = None) -> dict:
     """Train runs `runs` (flat indices into configs x seeds) of one group on one task, evaluate them.
 
     The runs form one vmapped program whose runs axis is sharded over `devices` (`mmpo_jax.api.plan`;
     padded to a multiple of their count by repeating runs). After each chunk: a checkpoint, the
     TensorBoard events (spec.tensorboard) and a progress line. Checkpoints hold only the real runs,
     as [configs, seeds, ...] when `runs` is the whole group, else as [len(runs), ...].
+    `tag` labels its lines (default TASK/GROUP).
     Returns the flat results: m/<metric> [r, iterations], eval/<k> [r], timing, devices.
     """
     static = spec.static_config(group, task)
     program = api.plan(static, group.points, spec.seeds, runs, devices)
     C, S, r = len(group.points), len(spec.seeds), len(runs)
     lead = (C, S) if r == C * S else (r,)
-    tag = f"{task}/{group.name}"
+    tag = tag or f"{task}/{group.name}"
     D = program.num_devices
 
     def to_disk(tree):  # padded, sharded -> the real runs on the host, laid out as in the checkpoint
@@ -391,21 +392,28 @@ def prepare_run_dir(spec: SweepSpec) -> bool:
         raise SystemExit(2)
 
 
-def run_sweep(spec: SweepSpec, only: tuple[str, str] | None = None) -> int:
+def run_sweep(spec: SweepSpec, only: tuple[str, str] | None = None,
+              block: tuple[int, int] | None = None) -> int:
     """Run every piece (task x group) not yet finished, each task's random-action baseline first, then
-    write the report; with `only` (task, group name), that piece alone, without baseline or report."""
+    write the report; with `only` (task, group name), that piece alone, without baseline or report;
+    with `block` (i, k) as well, block i of its runs split k ways (`host_part_path`), as a worker of
+    `workers=N` runs a piece split over several workers (experiments/workers.py merges the blocks)."""
     progress = Progress(spec.progress)
     try:
         place = make_placement(spec)  # before anything is created or computed
     except UsageError as e:
         print(f"error: {e}", file=sys.stderr)
         raise SystemExit(2)
+    if block is not None:
+        if only is None or place.multi:
+            raise ValueError("a block of a piece runs with `only` in a single-process sweep")
+        place = Placement(place.devices, *block)
     t_start = time.perf_counter()
     fresh = prepare_run_dir(spec)
     if spec.tensorboard and only is None:
         progress.say(f"live curves: tensorboard --logdir {os.path.join(spec.out, tensorboard.SUBDIR)}")
     with interrupts.deferred(interrupts.StopRequest(progress.say)) as request:
-        return _run_sweep(spec, progress, t_start, place, only, fresh, request)
+        return _run_sweep(spec, progress, t_start, place, only, fresh, request, block)
 
 
 def _jobs(spec: SweepSpec):
@@ -439,11 +447,11 @@ def run_baseline(spec: SweepSpec, task: str) -> int:
 
 
 def _run_sweep(spec: SweepSpec, progress: Progress, t_start: float, place: Placement, only,
-               fresh: bool, request: interrupts.StopRequest) -> int:
+               fresh: bool, request: interrupts.StopRequest, block: tuple[int, int] | None = None) -> int:
     limit = os.environ.get(STOP_ENV)
     stop = {"chunks": 0, "limit": int(limit.split(":")[0]) if limit else None,
             "kill": bool(limit) and limit.endswith(":kill"), "request": request}
-    if place.multi or len(place.devices) > 1:
+    if (place.multi and block is None) or len(place.devices) > 1:
         progress.say(f"process {place.process_index} of {place.process_count}: runs sharded over "
                      f"{len(place.devices)} {place.devices[0].platform} device(s)"
                      + (" (each host trains its block of every group's runs)" if place.multi else ""))
@@ -462,7 +470,7 @@ def _run_sweep(spec: SweepSpec, progress: Progress, t_start: float, place: Place
                     progress.say(f"[{task}/{group.name}] already finished (parts/{os.path.basename(part_path)})")
                     continue
                 request.check()
-                _run_share(spec, task, group, part_path, place, progress, stop)
+                _run_share(spec, task, group, part_path, place, progress, stop, block is not None)
         if only is not None:
             return 0
         if place.multi:
@@ -505,9 +513,11 @@ def finish(spec: SweepSpec, progress: Progress, t_start: float, fresh: bool = Fa
                  f"regenerate with: python -m experiments.report {spec.out}")
 
 
-def _run_share(spec, task, group, part_path, place: Placement, progress, stop) -> None:
+def _run_share(spec, task, group, part_path, place: Placement, progress, stop, worker_block: bool = False) -> None:
     """This process's runs of one job: the whole group (one process) -> parts/<task>__<group>.npz;
-    a block of it (several) -> parts/<task>__<group>__host<i>of<n>.npz, merged by process 0."""
+    a block of it (several hosts, or a worker's block) -> parts/<task>__<group>__host<i>of<n>.npz,
+    merged by process 0 (`merge_parts`) or by the workers' parent (`merge_piece`). A worker's block
+    labels its lines TASK/GROUP#<i+1>of<n>."""
     C, S = len(group.points), len(spec.seeds)
     ck_dir = os.path.join(spec.out, "checkpoints", f"{task}__{group.name}")
     if not place.multi:
@@ -523,8 +533,32 @@ def _run_share(spec, task, group, part_path, place: Placement, progress, stop) -
         progress.say(f"[{task}/{group.name}] {place.host_name()}'s runs already finished "
                      f"(parts/{os.path.basename(host_path)})")
     else:
-        part = run_job(spec, task, group, runs, f"{ck_dir}__{place.host_name()}", progress, stop, place.devices)
+        tag = f"{task}/{group.name}#{place.process_index + 1}of{place.process_count}" if worker_block else None
+        part = run_job(spec, task, group, runs, f"{ck_dir}__{place.host_name()}", progress, stop, place.devices,
+                       tag)
         files.atomic_savez(host_path, part)
+
+
+def block_paths(spec: SweepSpec, task: str, group, count: int) -> list[str]:
+    """The block parts of a piece whose runs are split `count` ways (`sharding.split_runs`; a block
+    without runs has none)."""
+    n = len(group.points) * len(spec.seeds)
+    return [host_part_path(spec.out, task, group.name, i, count)
+            for i in range(count) if len(sharding.split_runs(n, i, count))]
+
+
+def merge_piece(spec: SweepSpec, task: str, group, count: int, progress: Progress, what: str = "block(s)"
+                ) -> list[str]:
+    """parts/<task>__<group>.npz from the piece's `count` block parts (`merge_host_parts`), written
+    atomically once all exist; returns the block parts still missing (nothing written then)."""
+    paths = block_paths(spec, task, group, count)
+    absent = [p for p in paths if not os.path.exists(p)]
+    if absent:
+        return absent
+    merged = merge_host_parts([files.load_npz(p) for p in paths], len(group.points), len(spec.seeds))
+    files.atomic_savez(os.path.join(spec.out, "parts", f"{task}__{group.name}.npz"), merged)
+    progress.say(f"[{task}/{group.name}] merged the parts of {len(paths)} {what}")
+    return []
 
 
 def merge_parts(spec: SweepSpec, place: Placement, progress: Progress, poll_s: float = 5.0,
@@ -538,18 +572,8 @@ def merge_parts(spec: SweepSpec, place: Placement, progress: Progress, poll_s: f
     while True:
         missing = []
         for task, group, part_path in _jobs(spec):
-            if os.path.exists(part_path):
-                continue
-            n = len(group.points) * len(spec.seeds)
-            paths = [host_part_path(spec.out, task, group.name, i, place.process_count)
-                     for i in range(place.process_count) if len(sharding.split_runs(n, i, place.process_count))]
-            absent = [p for p in paths if not os.path.exists(p)]
-            if absent:
-                missing += absent
-                continue
-            merged = merge_host_parts([files.load_npz(p) for p in paths], len(group.points), len(spec.seeds))
-            files.atomic_savez(part_path, merged)
-            progress.say(f"[{task}/{group.name}] merged the parts of {len(paths)} host(s)")
+            if not os.path.exists(part_path):
+                missing += merge_piece(spec, task, group, place.process_count, progress, "host(s)")
         if not missing:
             return
         waited = time.perf_counter() - t0

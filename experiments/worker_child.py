@@ -1,6 +1,7 @@
 """`python -m experiments.worker_child TASK GROUP WORD...`: one worker of `workers=N`
 (experiments/workers.py starts it): the piece TASK x GROUP of the sweep the words describe, on one
-device, with relayed progress lines and no report; GROUP `workers.BASELINE`: TASK's random-action
+device, with relayed progress lines and no report (with MMPO_WORKER_BLOCK=I/K set: block I of the
+piece's runs split K ways, parts/TASK__GROUP__hostIofK.npz); GROUP `workers.BASELINE`: TASK's random-action
 baseline (parts/random__TASK.json). It ends itself (SIGKILL) when the parent is
 gone, killed or not: its work since the last checkpoint goes, as in a killed sweep, and the card is
 free for the rerun that resumes it."""
@@ -15,6 +16,7 @@ import time
 
 PARENT_ENV = "MMPO_SWEEP_PARENT"  # the parent's pid (experiments.workers sets it)
 NICE_ENV = "MMPO_WORKER_NICE"  # the CPU niceness the worker adds to its own (experiments.workers sets it)
+BLOCK_ENV = "MMPO_WORKER_BLOCK"  # "I/K": train block I of the piece's runs split K ways (experiments.workers sets it)
 
 
 def lower_priority(environ=os.environ) -> int:
@@ -77,7 +79,8 @@ def main(argv: list[str]) -> int:
     spec.devices, spec.workers = 1, 1
     if group == BASELINE:
         return runner.run_baseline(spec, task)
-    return runner.run_sweep(spec, only=(task, group))
+    block = os.environ.get(BLOCK_ENV)
+    return runner.run_sweep(spec, only=(task, group), block=tuple(int(x) for x in block.split("/")) if block else None)
 
 
 if __name__ == "__main__":

@@ -5,7 +5,10 @@ The parent starts up to N children `python -m experiments.worker_child TASK GROU
 for the pieces without parts/<task>__<group>.npz (each runs its piece by `runner.run_sweep(spec,
 only=...)`), the longest first, then one child per task without parts/random__<task>.json for its
 random-action baseline (GROUP `BASELINE`): those short programs run in the processes the shortest
-pieces free, so no piece waits for its task's baseline to compile. The next child starts as one ends,
+pieces free, so no piece waits for its task's baseline to compile. Where there are more worker slots
+than pieces, the longest piece's runs are split into blocks, one child each (`plan_blocks`; the child
+gets MMPO_WORKER_BLOCK=I/K and writes parts/<task>__<group>__hostIofK.npz, which the parent merges
+into the piece's part); a resumed piece keeps the split it has on disk. The next child starts as one ends,
 and relays their lines (tagged [task/group]; progress lines in place on a terminal, after a count
 of pieces done and running). Then `runner.finish` writes the report, as one process would. A
 failed or killed piece is named, the others go on, the parent exits non-zero, and the same
@@ -30,6 +33,7 @@ from __future__ import annotations
 import glob
 import importlib.util
 import os
+import re
 import shutil
 import signal
 import subprocess
@@ -42,12 +46,13 @@ from mmpo_jax import sharding
 
 from experiments import interrupts, rundir, runner
 from experiments.spec import SweepSpec, UsageError
-from experiments.worker_child import NICE_ENV, PARENT_ENV
+from experiments.worker_child import BLOCK_ENV, NICE_ENV, PARENT_ENV
 
 MAX_AUTO = 8
 MAX_NICE = 10  # the niceness of the workers started last (each worker: its start rank, at most this)
 BASELINE = "@random"  # the GROUP of a task's random-action baseline piece (no group name starts with @)
 PIECE_STOP_ENV = "MMPO_SWEEP_STOP_PIECE"
+BLOCKS_ENV = "MMPO_SWEEP_BLOCKS"
 MEM_FRACTION_ENV = "XLA_PYTHON_CLIENT_MEM_FRACTION"
 CUDA_PLUGINS = ("jax_cuda12_plugin", "jax_cuda13_plugin")
 
@@ -70,14 +75,54 @@ def longest_first(spec: SweepSpec, todo: list[tuple[str, str]]) -> list[tuple[st
     """`todo` in the order the workers start the pieces: the longest first (task weight x sequential
     env steps per run, total_steps / num_envs), ties in sweep order, so that with fewer workers than
     pieces the long pieces do not start last (fig3.6: 21 pieces, 8 workers)."""
-    groups = {g.name: g for g in spec.groups}
+    return sorted(todo, key=lambda piece: -piece_cost(spec, piece))  # sorted is stable: ties keep their order
 
-    def cost(piece):
-        task, group = piece
-        st = spec.static_config(groups[group], task)
-        return TASK_WEIGHT.get(task, 0.1) * st.total_steps / st.num_envs
 
-    return sorted(todo, key=lambda piece: -cost(piece))  # sorted is stable: ties keep their order
+def piece_cost(spec: SweepSpec, piece: tuple[str, str]) -> float:
+    """A piece's training time in TASK_WEIGHT units: task weight x sequential env steps per run."""
+    task, group = piece
+    st = spec.static_config(next(g for g in spec.groups if g.name == group), task)
+    return TASK_WEIGHT.get(task, 0.1) * st.total_steps / st.num_envs
+
+
+def _runs(spec: SweepSpec, group: str) -> int:
+    return len(next(g for g in spec.groups if g.name == group).points) * len(spec.seeds)
+
+
+def plan_blocks(spec: SweepSpec, todo: list[tuple[str, str]], slots: int) -> dict[tuple[str, str], int]:
+    """How many blocks of its runs each piece of `todo` trains in, as workers of its own (1: whole).
+
+    With more worker slots than pieces, the longest piece (`piece_cost` per block) is split one block
+    further while a slot is free, it has a run for each block, and it alone sets the sweep's length
+    (a tie with another piece stops: splitting one of two equal pieces does not end the sweep
+    sooner). A block's env batch is smaller, and an MJX step's latency grows with the batch, so the
+    blocks side by side finish sooner than the whole piece. One piece is never split (its runs
+    stay one program)."""
+    blocks = dict.fromkeys(todo, 1)
+    if len(todo) < 2:
+        return blocks
+    while sum(blocks.values()) < slots:
+        per_block = sorted(((piece_cost(spec, p) / k, p) for p, k in blocks.items()), reverse=True)
+        (top, piece), second = per_block[0], per_block[1][0]
+        if top <= second or blocks[piece] + 1 > _runs(spec, piece[1]):
+            break
+        blocks[piece] += 1
+    return blocks
+
+
+def split_in_progress(spec: SweepSpec, task: str, group: str) -> int | None:
+    """The block count a piece already has on disk (block parts or checkpoints of an earlier
+    invocation: `runner.host_part_path`, checkpoints/<task>__<group>__host<i>of<k>), 1 for a whole
+    piece's checkpoints, None for none: a resumed piece keeps its split, so that it ends where the
+    uninterrupted sweep would."""
+    pattern = re.compile(rf"{re.escape(task)}__{re.escape(group)}__host\d+of(\d+)(\.npz)?")
+    for folder in ("parts", "checkpoints"):
+        path = os.path.join(spec.out, folder)
+        for name in sorted(os.listdir(path)) if os.path.isdir(path) else []:
+            m = pattern.fullmatch(name)
+            if m:
+                return int(m.group(1))
+    return 1 if os.path.isdir(os.path.join(spec.out, "checkpoints", f"{task}__{group}")) else None
 
 
 def missing_baselines(spec: SweepSpec) -> list[tuple[str, str]]:
@@ -117,12 +162,12 @@ def resolve(spec: SweepSpec, environ=os.environ) -> int:
         one_gpu = gpus == 1 or (gpus > 1 and spec.devices == 1)
         if n_pieces <= 1 or not one_gpu or _several_processes(spec, environ):
             return 1
-        return min(n_pieces, MAX_AUTO)
+        return min(MAX_AUTO, sum(plan_blocks(spec, pieces(spec), MAX_AUTO).values()))
     count = int(spec.workers)
     if count > 1 and _several_processes(spec, environ):
         raise UsageError(f"workers={count}: the workers share one host's GPU, but this launch runs on "
                          f"several processes (distributed={spec.distributed}); use workers=1")
-    return max(1, min(count, n_pieces))
+    return max(1, min(count, sum(plan_blocks(spec, pieces(spec), count).values())))
 
 
 # ---------------------------------------------------------------------------------- environment
@@ -132,6 +177,7 @@ def child_env(count: int, gpu: bool, mps: dict | None, environ=os.environ) -> di
     of `mps` (`_start_mps`; a None value removes that variable)."""
     env = dict(environ, PYTHONUNBUFFERED="1")
     env.pop(PIECE_STOP_ENV, None)
+    env.pop(BLOCKS_ENV, None)
     if gpu:
         total = float(environ.get(MEM_FRACTION_ENV) or 0.9)
         env[MEM_FRACTION_ENV] = f"{total / count:.3f}"
@@ -238,8 +284,11 @@ def _pump(pipe, console: Console, worker: "Worker", is_err: bool) -> None:
 class Worker:
     """One child process running one piece, and the threads relaying its stdout and stderr."""
 
-    def __init__(self, spec: SweepSpec, task: str, group: str, env: dict, console: Console):
-        self.tag, self.cuda_refused = f"{task}/{group}", False
+    def __init__(self, spec: SweepSpec, task: str, group: str, env: dict, console: Console,
+                 block: tuple[int, int] | None = None):
+        self.tag, self.cuda_refused = f"{task}/{group}" + (f"#{block[0] + 1}of{block[1]}" if block else ""), False
+        if block:
+            env = dict(env, **{BLOCK_ENV: f"{block[0]}/{block[1]}"})
         cmd = [sys.executable, "-m", "experiments.worker_child", task, group, *spec.argv]
         self.proc = subprocess.Popen(cmd, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
                                      bufsize=1, start_new_session=True)  # Ctrl-C reaches it through us, once
@@ -261,20 +310,55 @@ def _why(rc: int) -> str:
 
 # ---------------------------------------------------------------------------------------- parent
 
+def block_counts(spec: SweepSpec, unfinished: list[tuple[str, str]], count: int,
+                 environ=os.environ) -> dict[tuple[str, str], int]:
+    """Each unfinished piece's block count: the one on disk (`split_in_progress`), else `plan_blocks`'
+    (test hook MMPO_SWEEP_BLOCKS=TASK/GROUP=K: K for that piece instead)."""
+    planned = plan_blocks(spec, unfinished, count)
+    hook = environ.get(BLOCKS_ENV)
+    if hook:
+        piece, _, k = hook.rpartition("=")
+        planned.update({p: int(k) for p in unfinished if "/".join(p) == piece})
+    return {p: k if (k := split_in_progress(spec, *p)) is not None else planned[p] for p in unfinished}
+
+
+def _block_queue(spec: SweepSpec, split: dict, progress: runner.Progress) -> list[tuple[str, str, tuple | None]]:
+    """(task, group, block) for every piece and block still to train, the longest per block first;
+    block None: the whole piece, (i, k): block i of k (those whose part exists are skipped)."""
+    queue = []
+    for (task, group), k in split.items():
+        if k == 1:
+            queue.append((piece_cost(spec, (task, group)), task, group, None))
+            continue
+        groups = {g.name: g for g in spec.groups}
+        done = 0
+        for path in runner.block_paths(spec, task, groups[group], k):
+            i = int(re.search(r"__host(\d+)of\d+\.npz$", path).group(1))
+            if os.path.exists(path):
+                done += 1
+            else:
+                queue.append((piece_cost(spec, (task, group)) / k, task, group, (i, k)))
+        progress.say(f"[{task}/{group}] runs split into {k} blocks, one worker each"
+                     + (f" ({done} already finished)" if done else ""))
+    queue.sort(key=lambda item: -item[0])  # stable: ties keep the sweep's order
+    return [(task, group, block) for _, task, group, block in queue]
+
+
 def run(spec: SweepSpec, count: int, environ=os.environ) -> int:
     """Run the sweep's unfinished pieces in up to `count` worker processes, then the report.
     Returns 0, 130 (interrupted), 2 (a worker refused its input or checkpoint) or 1 (a worker failed)."""
     progress = runner.Progress(spec.progress)
     t_start = time.perf_counter()
     fresh = runner.prepare_run_dir(spec)
-    todo = []
+    unfinished = []
     for task, group in pieces(spec):
         if os.path.exists(os.path.join(spec.out, "parts", f"{task}__{group}.npz")):
             progress.say(f"[{task}/{group}] already finished (parts/{task}__{group}.npz)")
         else:
-            todo.append((task, group))
+            unfinished.append((task, group))
+    split = block_counts(spec, unfinished, count, environ)
     baselines = missing_baselines(spec)
-    todo = longest_first(spec, todo) + baselines
+    todo = _block_queue(spec, split, progress) + [(t, g, None) for t, g in baselines]
     gpu = gpu_count(environ) > 0
     count = min(count, len(todo)) or 1
     mps, root, how = _start_mps(gpu, count, environ) if todo else (None, None, "")
@@ -282,7 +366,9 @@ def run(spec: SweepSpec, count: int, environ=os.environ) -> int:
     if todo:
         share = f", each with {MEM_FRACTION_ENV}={env[MEM_FRACTION_ENV]}" if gpu else ""
         extra = f" and {len(baselines)} random-action baseline(s)" if baselines else ""
-        progress.say(f"workers: {len(todo) - len(baselines)} piece(s){extra} in {count} process(es) at a time"
+        programs = len(todo) - len(baselines)
+        blocks = f" as {programs} programs" if programs != len(unfinished) else ""
+        progress.say(f"workers: {len(unfinished)} piece(s){blocks}{extra} in {count} process(es) at a time"
                      f"{share}; {how}")
     if spec.tensorboard:
         progress.say(f"live curves: tensorboard --logdir {os.path.join(spec.out, runner.tensorboard.SUBDIR)}")
@@ -300,6 +386,12 @@ def run(spec: SweepSpec, count: int, environ=os.environ) -> int:
         return 130
     if failed:
         return 2 if any(rc == 2 for _, rc, _ in failed) else 1
+    groups = {g.name: g for g in spec.groups}
+    for (task, group), k in split.items():
+        if k > 1 and runner.merge_piece(spec, task, groups[group], k, progress):
+            print(f"error: piece {task}/{group}: block parts missing after its workers ended; rerun the "
+                  f"same command to run them", file=sys.stderr)
+            return 1
     for task in spec.tasks:  # normally written by the task's baseline piece
         runner.ensure_random_baseline(spec, task, progress)
     runner.finish(spec, progress, t_start, fresh)
@@ -319,11 +411,11 @@ def _schedule(spec, todo, count, env, console, environ) -> tuple[list[tuple[str,
         while pending or running:
             try:
                 while pending and len(running) < count and not signals:
-                    task, group = pending.pop(0)
+                    task, group, block = pending.pop(0)
                     child = dict(env, **{PARENT_ENV: str(os.getpid()), NICE_ENV: str(min(started, MAX_NICE))})
                     if stop_hook and stop_hook[0] == f"{task}/{group}":
                         child[runner.STOP_ENV] = stop_hook[1]
-                    running.append(Worker(spec, task, group, child, console))
+                    running.append(Worker(spec, task, group, child, console, block))
                     started += 1
                     console.running = len(running)
                 for w in [w for w in running if w.finished()]:

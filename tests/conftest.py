@@ -136,7 +136,7 @@ def subprocess_env(cache_dir, extra=None) -> dict:
     `extra`."""
     from experiments import runner, workers
 
-    hooks = (runner.STOP_ENV, runner.PROCESS_ENV, workers.PIECE_STOP_ENV)
+    hooks = (runner.STOP_ENV, runner.PROCESS_ENV, workers.PIECE_STOP_ENV, workers.BLOCKS_ENV)
     env = {k: v for k, v in os.environ.items() if k not in hooks}
     env.update(PYTHONPATH=ROOT + os.pathsep + os.environ.get("PYTHONPATH", ""),
                JAX_COMPILATION_CACHE_DIR=str(cache_dir), JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS="0",

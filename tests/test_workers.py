@@ -92,6 +92,43 @@ def test_the_longest_pieces_start_first():
     assert task == "halfcheetah" and num_envs[group] == 1  # 1e6 sequential steps per run, not 62,500
 
 
+def test_the_longest_piece_is_split_into_blocks_while_it_alone_sets_the_length():
+    """Table 3.4 with eight worker slots: HalfCheetah (the longest, 8.3 against Walker2d's 6.7) as two
+    blocks of its twelve runs, nothing else; seven slots: no split; pieces of equal length, a single
+    piece and a piece with fewer runs than blocks are not split."""
+    spec = sweep.parse(["preset=table3.4", "out=/tmp/unused-dir"])
+    all_ = workers.pieces(spec)
+    eight = workers.plan_blocks(spec, all_, 8)
+    assert eight[("halfcheetah", "mmpo")] == 2 and sum(eight.values()) == 8
+    assert workers.plan_blocks(spec, all_, 7) == dict.fromkeys(all_, 1)
+    nine = workers.plan_blocks(spec, all_, 9)
+    assert nine[("halfcheetah", "mmpo")] == nine[("walker2d", "mmpo")] == 2 and sum(nine.values()) == 9
+    tiny = sweep.parse(TINY)
+    assert workers.plan_blocks(tiny, workers.pieces(tiny), 8) == dict.fromkeys(workers.pieces(tiny), 1)
+    one = [("halfcheetah", "mmpo")]
+    assert workers.plan_blocks(spec, one, 8) == {one[0]: 1}
+    two_runs = sweep.parse(["env=reacher,halfcheetah", "eps=0.015", "seeds=2", "out=/tmp/unused-dir"])
+    assert workers.plan_blocks(two_runs, workers.pieces(two_runs), 8)[("halfcheetah", "mmpo")] == 2  # a run each
+    # auto on one GPU takes the slot the split uses
+    assert workers.resolve(spec, {"JAX_PLATFORMS": "cpu"}) == 1
+    assert workers.resolve(sweep.parse(["preset=table3.4", "workers=8", "out=/tmp/unused-dir"]), {}) == 8
+
+
+def test_a_resumed_piece_keeps_the_split_it_has_on_disk(tmp_path):
+    spec = sweep.parse(["preset=table3.4", f"out={tmp_path}"])
+    assert workers.split_in_progress(spec, "halfcheetah", "mmpo") is None
+    os.makedirs(tmp_path / "checkpoints" / "walker2d__mmpo")
+    os.makedirs(tmp_path / "checkpoints" / "halfcheetah__mmpo__host1of3")
+    assert workers.split_in_progress(spec, "walker2d", "mmpo") == 1
+    assert workers.split_in_progress(spec, "halfcheetah", "mmpo") == 3
+    os.makedirs(tmp_path / "parts")
+    (tmp_path / "parts" / "hopper__mmpo__host0of2.npz").write_bytes(b"")
+    assert workers.split_in_progress(spec, "hopper", "mmpo") == 2
+    counts = workers.block_counts(spec, workers.pieces(spec), 8, {})
+    assert counts[("halfcheetah", "mmpo")] == 3 and counts[("walker2d", "mmpo")] == 1
+    assert counts[("hopper", "mmpo")] == 2 and counts[("reacher", "mmpo")] == 1
+
+
 def test_baselines_queue_shortest_task_first_and_only_where_missing(tmp_path):
     """The random-action baseline pieces, queued after the training pieces: one per task, the
     shortest task's first (its pieces end first), none for a task whose baseline file exists."""
@@ -151,7 +188,7 @@ def test_interrupt_reaches_every_worker_and_starts_no_more(monkeypatch, capsys):
     started = []
 
     class Sleeper:  # a worker that waits until interrupted, then exits as a sweep does (130)
-        def __init__(self, spec, task, group, env, console):
+        def __init__(self, spec, task, group, env, console, block=None):
             self.tag, self.nice = f"{task}/{group}", env[worker_child.NICE_ENV]
             code = ("import time\nfrom experiments.worker_child import accept_interrupts\naccept_interrupts()\n"
                     "try:\n    time.sleep(120)\nexcept KeyboardInterrupt:\n    raise SystemExit(130)")
@@ -170,7 +207,7 @@ def test_interrupt_reaches_every_worker_and_starts_no_more(monkeypatch, capsys):
 
     monkeypatch.setattr(workers, "Worker", Sleeper)
     spec = sweep.parse([w for w in TINY if not w.startswith("algo=")] + ["algo=mmpo,ppo,trpo", "out=x"])
-    todo = workers.pieces(spec)
+    todo = [(task, group, None) for task, group in workers.pieces(spec)]
     assert len(todo) == 3
     timer = threading.Thread(target=interrupt, daemon=True)
     timer.start()
@@ -314,6 +351,37 @@ def test_killed_worker_resumes(cli, reference):
     assert p.returncode == 0, p.stdout[-2000:] + p.stderr[-3000:]
     assert "[point_mass/mmpo] already finished" in p.stdout
     assert "[point_mass/ppo] resumed from checkpoint at iteration 2/4" in p.stdout
+    _same_results(reference, d)
+
+
+@pytest.mark.slow
+def test_a_piece_split_into_blocks_equals_one_process_and_resumes(cli, reference):
+    """The PPO piece as two blocks of its four runs, one worker each: the same results as one
+    process; killed after its first checkpoint, each block resumes, under the split it has on disk."""
+    split = {workers.BLOCKS_ENV: "point_mass/ppo=2"}
+    p = cli(["out=split", "workers=3"], split)
+    assert p.returncode == 0, p.stdout[-2000:] + p.stderr[-3000:]
+    out = p.stdout
+    assert "[point_mass/ppo] runs split into 2 blocks, one worker each" in out
+    assert "workers: 2 piece(s) as 3 programs and 1 random-action baseline(s)" in out
+    for tag in ("point_mass/ppo#1of2", "point_mass/ppo#2of2"):
+        assert f"[{tag}] done: 4 iterations" in out, out
+    assert "[point_mass/ppo] merged the parts of 2 block(s)" in out
+    d = cli.root / "split"
+    parts = sorted(os.listdir(d / "parts"))
+    assert "point_mass__ppo__host0of2.npz" in parts and "point_mass__ppo__host1of2.npz" in parts
+    _same_results(reference, d)
+
+    hook = {**split, workers.PIECE_STOP_ENV: "point_mass/ppo=1:kill"}  # both blocks, after 2 of 4 iterations
+    p = cli(["out=split-killed", "workers=3"], hook)
+    assert p.returncode == 1, p.stdout[-2000:] + p.stderr[-3000:]
+    assert "piece point_mass/ppo#1of2 failed (killed by SIGKILL)" in p.stderr
+    d = cli.root / "split-killed"
+    assert (d / "checkpoints" / "point_mass__ppo__host1of2" / "2").is_dir()
+    p = cli(["out=split-killed", "workers=3"])  # no hook: the split comes from the checkpoints
+    assert p.returncode == 0, p.stdout[-2000:] + p.stderr[-3000:]
+    for tag in ("point_mass/ppo#1of2", "point_mass/ppo#2of2"):
+        assert f"[{tag}] resumed from checkpoint at iteration 2/4" in p.stdout, p.stdout
     _same_results(reference, d)
 
 
