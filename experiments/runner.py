@@ -24,6 +24,7 @@ import dataclasses
 import json
 import math
 import os
+import re
 import signal
 import sys
 import time
@@ -175,6 +176,21 @@ def make_placement(spec: SweepSpec, environ=None) -> Placement:
 
 def host_part_path(out: str, task: str, group: str, index: int, count: int) -> str:
     return os.path.join(out, "parts", f"{task}__{group}__host{index}of{count}.npz")
+
+
+def split_on_disk(out: str, task: str, group: str) -> int | None:
+    """The block count a piece already has in run directory `out`: K where block parts or
+    checkpoints of its runs split K ways exist (`host_part_path`, checkpoints/<task>__<group>__host<i>of<K>),
+    1 where the whole piece's checkpoints exist, None for neither. A resumed piece keeps its split,
+    so that it ends where the uninterrupted sweep would, whichever worker count resumes it."""
+    pattern = re.compile(rf"{re.escape(task)}__{re.escape(group)}__host\d+of(\d+)(\.npz)?")
+    for folder in ("parts", "checkpoints"):
+        path = os.path.join(out, folder)
+        for name in sorted(os.listdir(path)) if os.path.isdir(path) else []:
+            m = pattern.fullmatch(name)
+            if m:
+                return int(m.group(1))
+    return 1 if os.path.isdir(os.path.join(out, "checkpoints", f"{task}__{group}")) else None
 
 
 def fold_part(flat: dict[str, np.ndarray], C: int, S: int) -> dict[str, np.ndarray]:
@@ -521,6 +537,12 @@ def _run_share(spec, task, group, part_path, place: Placement, progress, stop, w
     C, S = len(group.points), len(spec.seeds)
     ck_dir = os.path.join(spec.out, "checkpoints", f"{task}__{group.name}")
     if not place.multi:
+        k = split_on_disk(spec.out, task, group.name) or 1
+        if k > 1:  # begun as blocks by workers: resume them one after another, then merge
+            for i in range(k):
+                _run_share(spec, task, group, part_path, Placement(place.devices, i, k), progress, stop, True)
+            merge_piece(spec, task, group, k, progress)
+            return
         part = run_job(spec, task, group, range(C * S), ck_dir, progress, stop, place.devices)
         files.atomic_savez(part_path, fold_part(part, C, S))
         return

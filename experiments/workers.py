@@ -33,7 +33,6 @@ from __future__ import annotations
 import glob
 import importlib.util
 import os
-import re
 import shutil
 import signal
 import subprocess
@@ -108,21 +107,6 @@ def plan_blocks(spec: SweepSpec, todo: list[tuple[str, str]], slots: int) -> dic
             break
         blocks[piece] += 1
     return blocks
-
-
-def split_in_progress(spec: SweepSpec, task: str, group: str) -> int | None:
-    """The block count a piece already has on disk (block parts or checkpoints of an earlier
-    invocation: `runner.host_part_path`, checkpoints/<task>__<group>__host<i>of<k>), 1 for a whole
-    piece's checkpoints, None for none: a resumed piece keeps its split, so that it ends where the
-    uninterrupted sweep would."""
-    pattern = re.compile(rf"{re.escape(task)}__{re.escape(group)}__host\d+of(\d+)(\.npz)?")
-    for folder in ("parts", "checkpoints"):
-        path = os.path.join(spec.out, folder)
-        for name in sorted(os.listdir(path)) if os.path.isdir(path) else []:
-            m = pattern.fullmatch(name)
-            if m:
-                return int(m.group(1))
-    return 1 if os.path.isdir(os.path.join(spec.out, "checkpoints", f"{task}__{group}")) else None
 
 
 def missing_baselines(spec: SweepSpec) -> list[tuple[str, str]]:
@@ -312,14 +296,14 @@ def _why(rc: int) -> str:
 
 def block_counts(spec: SweepSpec, unfinished: list[tuple[str, str]], count: int,
                  environ=os.environ) -> dict[tuple[str, str], int]:
-    """Each unfinished piece's block count: the one on disk (`split_in_progress`), else `plan_blocks`'
+    """Each unfinished piece's block count: the one on disk (`runner.split_on_disk`), else `plan_blocks`'
     (test hook MMPO_SWEEP_BLOCKS=TASK/GROUP=K: K for that piece instead)."""
     planned = plan_blocks(spec, unfinished, count)
     hook = environ.get(BLOCKS_ENV)
     if hook:
         piece, _, k = hook.rpartition("=")
         planned.update({p: int(k) for p in unfinished if "/".join(p) == piece})
-    return {p: k if (k := split_in_progress(spec, *p)) is not None else planned[p] for p in unfinished}
+    return {p: k if (k := runner.split_on_disk(spec.out, *p)) is not None else planned[p] for p in unfinished}
 
 
 def _block_queue(spec: SweepSpec, split: dict, progress: runner.Progress) -> list[tuple[str, str, tuple | None]]:
@@ -330,11 +314,11 @@ def _block_queue(spec: SweepSpec, split: dict, progress: runner.Progress) -> lis
         if k == 1:
             queue.append((piece_cost(spec, (task, group)), task, group, None))
             continue
-        groups = {g.name: g for g in spec.groups}
         done = 0
-        for path in runner.block_paths(spec, task, groups[group], k):
-            i = int(re.search(r"__host(\d+)of\d+\.npz$", path).group(1))
-            if os.path.exists(path):
+        for i in range(k):
+            if not sharding.split_runs(_runs(spec, group), i, k):
+                continue
+            if os.path.exists(runner.host_part_path(spec.out, task, group, i, k)):
                 done += 1
             else:
                 queue.append((piece_cost(spec, (task, group)) / k, task, group, (i, k)))

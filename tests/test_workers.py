@@ -115,15 +115,17 @@ def test_the_longest_piece_is_split_into_blocks_while_it_alone_sets_the_length()
 
 
 def test_a_resumed_piece_keeps_the_split_it_has_on_disk(tmp_path):
+    """Block parts or block checkpoints name the split; a whole piece's checkpoints mean 1; the
+    workers' plan yields to what is on disk."""
     spec = sweep.parse(["preset=table3.4", f"out={tmp_path}"])
-    assert workers.split_in_progress(spec, "halfcheetah", "mmpo") is None
+    assert runner.split_on_disk(str(tmp_path), "halfcheetah", "mmpo") is None
     os.makedirs(tmp_path / "checkpoints" / "walker2d__mmpo")
     os.makedirs(tmp_path / "checkpoints" / "halfcheetah__mmpo__host1of3")
-    assert workers.split_in_progress(spec, "walker2d", "mmpo") == 1
-    assert workers.split_in_progress(spec, "halfcheetah", "mmpo") == 3
+    assert runner.split_on_disk(str(tmp_path), "walker2d", "mmpo") == 1
+    assert runner.split_on_disk(str(tmp_path), "halfcheetah", "mmpo") == 3
     os.makedirs(tmp_path / "parts")
     (tmp_path / "parts" / "hopper__mmpo__host0of2.npz").write_bytes(b"")
-    assert workers.split_in_progress(spec, "hopper", "mmpo") == 2
+    assert runner.split_on_disk(str(tmp_path), "hopper", "mmpo") == 2
     counts = workers.block_counts(spec, workers.pieces(spec), 8, {})
     assert counts[("halfcheetah", "mmpo")] == 3 and counts[("walker2d", "mmpo")] == 1
     assert counts[("hopper", "mmpo")] == 2 and counts[("reacher", "mmpo")] == 1
@@ -357,7 +359,8 @@ def test_killed_worker_resumes(cli, reference):
 @pytest.mark.slow
 def test_a_piece_split_into_blocks_equals_one_process_and_resumes(cli, reference):
     """The PPO piece as two blocks of its four runs, one worker each: the same results as one
-    process; killed after its first checkpoint, each block resumes, under the split it has on disk."""
+    process; killed after their first checkpoint, the blocks resume under the split they have on
+    disk, here in one process (workers=1)."""
     split = {workers.BLOCKS_ENV: "point_mass/ppo=2"}
     p = cli(["out=split", "workers=3"], split)
     assert p.returncode == 0, p.stdout[-2000:] + p.stderr[-3000:]
@@ -378,10 +381,11 @@ def test_a_piece_split_into_blocks_equals_one_process_and_resumes(cli, reference
     assert "piece point_mass/ppo#1of2 failed (killed by SIGKILL)" in p.stderr
     d = cli.root / "split-killed"
     assert (d / "checkpoints" / "point_mass__ppo__host1of2" / "2").is_dir()
-    p = cli(["out=split-killed", "workers=3"])  # no hook: the split comes from the checkpoints
+    p = cli(["out=split-killed", "workers=1"])  # one process: the blocks on disk, one after another
     assert p.returncode == 0, p.stdout[-2000:] + p.stderr[-3000:]
     for tag in ("point_mass/ppo#1of2", "point_mass/ppo#2of2"):
         assert f"[{tag}] resumed from checkpoint at iteration 2/4" in p.stdout, p.stdout
+    assert "[point_mass/ppo] merged the parts of 2 block(s)" in p.stdout
     _same_results(reference, d)
 
 
