@@ -24,8 +24,9 @@ Each worker runs at a CPU niceness of its start rank (0 for the longest piece, a
 the pieces' programs compile at the same time on the host's cores, and the piece that sets the
 sweep's length gets the largest share.
 
-Test hook: MMPO_SWEEP_STOP_PIECE=TASK/GROUP=N (or N:kill) gives that piece's child alone
-runner's MMPO_SWEEP_STOP_AFTER_CHUNKS=N (N:kill).
+Test hooks: MMPO_SWEEP_STOP_PIECE=TASK/GROUP=N (or N:kill) gives that piece's children alone
+runner's MMPO_SWEEP_STOP_AFTER_CHUNKS=N (N:kill); MMPO_SWEEP_BLOCKS=TASK/GROUP=K trains that piece
+as K blocks whatever `plan_blocks` says.
 """
 
 from __future__ import annotations
