@@ -42,13 +42,14 @@ from mmpo_jax import config, envs
 # The factors that are grid points of a sweep (traced hyperparameters at 0 or 1): the learning-rate
 # schedule and every 0/1 selector of mmpo_jax.config, named as the CLI names their levels.
 TRACED = ("lr_decay", *config.SELECTORS)
-FACTORS = (*TRACED, "data", "mean_output", "integrator", "contacts", "action_space")
+FACTORS = (*TRACED, "data", "mean_output", "integrator", "contacts", "action_space", "matmul_precision")
 LEVEL_NAMES = {"lr_decay": {0.0: "constant", 1.0: "linear"},
                **{f: {0.0: zero, 1.0: one} for f, (zero, one) in config.SELECTORS.items()}}
 MARGIN, LEVEL, RESAMPLES = 0.1, 0.9, 4000
 ALTERNATIVES = {**{f: (0.0, 1.0) for f in TRACED}, "data": ("vecnormalize", "ppo1"),
                 "mean_output": ("linear", "tanh"), "integrator": ("euler", "rk4"),
-                "contacts": ("brax", "gym"), "action_space": ("unit", "gym"), "num_envs": ()}
+                "contacts": ("brax", "gym"), "action_space": ("unit", "gym"),
+                "matmul_precision": ("default", "highest"), "num_envs": ()}
 # num_envs (`--factor num_envs` only): the library's width against the one other width among the arms;
 # the other comparisons pool over widths, as the runs of one analysis share one.
 RULE = ("Per task x configuration (a cell): d = mean(b) - mean(a) over all seeds of each level, divided by the "
@@ -78,6 +79,7 @@ def arms(data: dict[str, Any]) -> list[dict[str, Any]]:
                    "data": static.get("data", "vecnormalize"), "mean_output": static.get("mean_output", "linear"),
                    "integrator": static.get("integrator", "euler"), "contacts": static.get("contacts", "brax"),
                    "action_space": static.get("action_space", "unit"),
+                   "matmul_precision": static.get("matmul_precision", "default"),
                    "num_envs": static.get("num_envs"),
                    "scores": report._finite_seeds(g["sampled"][c], ok), "eps": hp.get("eps"),
                    "seeds": int(ok.sum())}
@@ -258,7 +260,7 @@ def library_defaults() -> dict[str, Any]:
     hp, st = config.default_hparams("mmpo"), config.default_static("mmpo")
     return {**{f: float(getattr(hp, f)) for f in TRACED}, "data": st.data,
             "mean_output": st.mean_output, "integrator": envs.BASE_INTEGRATOR, "contacts": st.contacts,
-            "action_space": st.action_space}
+            "action_space": st.action_space, "matmul_precision": st.matmul_precision}
 
 
 def analyse_factor(run_dirs: list[str], factor: str) -> dict[str, Any]:
@@ -370,7 +372,8 @@ def readme(result: dict[str, Any]) -> str:
     ]
     defaults_arm = {"lr_decay": d["lr_decay"], "kl_direction": d["kl_direction"], "data": d["data"],
                     "mean_output": d["mean_output"], "integrator": d["integrator"],
-                    "contacts": d.get("contacts", "brax"), "action_space": d.get("action_space", "unit")}
+                    "contacts": d.get("contacts", "brax"), "action_space": d.get("action_space", "unit"),
+                    "matmul_precision": d.get("matmul_precision", "default")}
     lines += thesis_markdown(all_arms, defaults_arm, result["random"])
     lines += ["## Comparisons", ""]
     for r in result["comparisons"]:

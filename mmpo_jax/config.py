@@ -15,10 +15,12 @@ identically 0 with zero gradient, so a grid mixing MMPO and MMPO+Ent still compi
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
-from typing import Any
+from typing import Any, Callable
 
 import flax.struct
+import jax
 import jax.numpy as jnp
 
 from mmpo_jax import envs
@@ -35,10 +37,12 @@ ACTION_BOUNDS = ("clip", "simulator")
 ACTIVATIONS = ("relu", "tanh")
 MEAN_OUTPUTS = ("linear", "tanh")
 DATA_HANDLING = ("vecnormalize", "ppo1")
+MATMUL_PRECISIONS = ("default", "highest")
 # StaticConfig fields added after runs were first checkpointed, with the value those runs implicitly had.
 ADDED_FIELDS = {"action_bounds": "clip", "learner_unroll": 1, "solver_iterations": None, "activation": "relu",
                 "mean_output": "linear", "data": "vecnormalize", "value_clip": True,
-                "integrator": "euler", "contacts": "brax", "action_space": "unit"}
+                "integrator": "euler", "contacts": "brax", "action_space": "unit",
+                "matmul_precision": "default"}
 
 
 def _key(kind: str, choices: tuple[str, ...] = ()):
@@ -103,6 +107,11 @@ class StaticConfig:
         gym's -v2 action spaces: InvertedPendulum's [-3, 3], so the policy's initial std of 1 is a
         third of the range rather than all of it; the other six tasks' ranges are [-1, 1]). Only
         "unit" for the toy task.
+      matmul_precision: the precision of float32 matrix products in the whole program (physics,
+        networks, losses): "default" (JAX's: full float32 on a CPU, TF32 tensor cores, a 10-bit
+        mantissa, on NVIDIA GPUs since Ampere, H100 and H200 included) or "highest" (full float32
+        everywhere; `jax.default_matmul_precision("highest")` while the program is traced). A CPU
+        computes the same either way.
     """
 
     algo: str = "mmpo"
@@ -134,6 +143,18 @@ class StaticConfig:
     integrator: str = _key("choice", envs.INTEGRATORS)("euler")
     contacts: str = _key("choice", envs.CONTACTS)("brax")
     action_space: str = _key("choice", envs.ACTION_SPACES)("unit")
+    matmul_precision: str = _key("choice", MATMUL_PRECISIONS)("default")
+
+    def traced_with_precision(self, fn: Callable) -> Callable:
+        """`fn` traced under `matmul_precision` (unchanged for "default")."""
+        if self.matmul_precision == "default":
+            return fn
+
+        @functools.wraps(fn)
+        def wrapped(*args, **kwargs):
+            with jax.default_matmul_precision(self.matmul_precision):
+                return fn(*args, **kwargs)
+        return wrapped
 
     @property
     def obs_clip(self) -> float:

@@ -60,7 +60,7 @@ def make_evaluate(static: StaticConfig, env=None, nets: Networks | None = None) 
         return {"sampled_return": jnp.mean(returns[:n]), "mean_action_return": jnp.mean(returns[n:]),
                 "sampled_return_std": jnp.std(returns[:n]), "mean_action_return_std": jnp.std(returns[n:])}
 
-    return evaluate
+    return static.traced_with_precision(evaluate)
 
 
 def make_random_baseline(static: StaticConfig, env=None) -> Callable:
@@ -75,4 +75,4 @@ def make_random_baseline(static: StaticConfig, env=None) -> Callable:
 
         return jnp.mean(run_episodes(env, act, key, static.eval_episodes))
 
-    return random_return
+    return static.traced_with_precision(random_return)

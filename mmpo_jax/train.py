@@ -181,7 +181,9 @@ def make_trainer(static: StaticConfig, env=None, algorithm: base.Algorithm | Non
     def run(state: TrainState, hp: Hyperparams, num_iterations: int) -> tuple[TrainState, dict]:
         return jax.lax.scan(lambda s, _: iteration(s, hp), state, None, length=num_iterations)
 
-    return Trainer(static, env, nets, algorithm, init, run, iteration, collect, update, resets)
+    traced = static.traced_with_precision
+    return Trainer(static, env, nets, algorithm, traced(init), traced(run), traced(iteration), traced(collect),
+                   traced(update), resets)
 
 
 def make_train(static: StaticConfig, env=None, algorithm: base.Algorithm | None = None,

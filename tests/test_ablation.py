@@ -8,7 +8,7 @@ from experiments import ablation
 
 def arm(task, factor_levels, scores, base="MMPO (eps=0.015)"):
     levels = {"lr_decay": 0.0, "kl_direction": 0.0, "ramp_idle": 0.0, "env_start": 0.0, "data": "vecnormalize", "mean_output": "linear", "integrator": "euler",
-              "contacts": "brax", "action_space": "unit",
+              "contacts": "brax", "action_space": "unit", "matmul_precision": "default",
               **factor_levels}
     return {"task": task, "algo": "mmpo", "base": base, "scores": np.asarray(scores, float), **levels}
 
@@ -73,6 +73,16 @@ def test_action_space_is_a_factor_with_unit_as_the_library_default():
     assert r["choice"] == "unit" and r["cells"][0]["n_a"] == 24 and r["cells"][0]["n_b"] == 24
     assert ablation.library_defaults()["action_space"] == "unit"
     assert ablation.ALTERNATIVES["action_space"] == ("unit", "gym") and "action_space" in ablation.FACTORS
+
+
+def test_matmul_precision_is_a_factor_with_default_as_the_library_default():
+    rng = np.random.default_rng(6)
+    arms = [arm("a", {"lr_decay": 1.0, "matmul_precision": p}, rng.normal(100, 2, 24)) for p in ("default", "highest")]
+    r = ablation.compare(arms, {"a": 0.0}, "matmul_precision", "default", "highest", {"lr_decay": 1.0})
+    assert r["choice"] == "default" and r["cells"][0]["n_a"] == 24 and r["cells"][0]["n_b"] == 24
+    assert ablation.library_defaults()["matmul_precision"] == "default"
+    assert ablation.ALTERNATIVES["matmul_precision"] == ("default", "highest")
+    assert "matmul_precision" in ablation.FACTORS
 
 
 def test_thesis_table_marks_tasks_without_a_thesis_number():

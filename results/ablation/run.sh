@@ -2,7 +2,7 @@
 # The runs behind results/ablation/README.md: one sweep process per task on one GPU, sharing the card
 # through MPS where nvidia-cuda-mps-control exists. Rerunning the same command resumes every unfinished
 # sweep from its last checkpoint.
-#   bash results/ablation/run.sh RUNS_DIR [SECONDS] [TASKS] [grid|variants|integrator|integrator_ab|num_envs|ramp_idle|env_start]
+#   bash results/ablation/run.sh RUNS_DIR [SECONDS] [TASKS] [grid|variants|integrator|integrator_ab|num_envs|ramp_idle|env_start|precision]
 # grid (default): Table 3.4's two configurations x lr_decay 0,1 x kl_direction new_old,old_new on TASKS
 #   (default all seven), and f-PPO x lr_decay 0,1 on $FPPO_TASKS;
 # variants: data=ppo1 and mean_output=tanh at lr_decay=1 x both KL directions on TASKS (the README used
@@ -17,7 +17,9 @@
 # ramp_idle: MMPO (eps=0.015) with ramp_idle=step,skip, both in one program per task, at NUM_ENVS
 #   (then: experiments.ablation RUNS/*/ --factor ramp_idle);
 # env_start: MMPO (eps=0.015) with env_start=sync,staggered, both in one program per task, at NUM_ENVS
-#   (then: experiments.ablation RUNS/*/ --factor env_start).
+#   (then: experiments.ablation RUNS/*/ --factor env_start);
+# precision: MMPO (eps=0.015) with matmul_precision=default and =highest, one sweep per task and level
+#   (a static key: two programs), at NUM_ENVS (then: experiments.ablation RUNS/*/ --factor matmul_precision).
 # SECONDS: wall limit per process (default 3600); at the limit a sweep checkpoints the chunk in flight
 #   and stops, killed only GRACE seconds later (default 60). Then: python -m experiments.ablation RUNS_DIR/*/ --out DIR
 set -u
@@ -47,7 +49,10 @@ case $mode in
     for t in ${tasks//,/ }; do jobs+=("mmpo-$t-ramp-idle|algo=mmpo env=$t eps=0.015 ramp_idle=step,skip"); done;;
   env_start)
     for t in ${tasks//,/ }; do jobs+=("mmpo-$t-env-start|algo=mmpo env=$t eps=0.015 env_start=sync,staggered"); done;;
-  *) echo "mode $mode: valid choices: grid, variants, integrator, integrator_ab, num_envs, ramp_idle, env_start" >&2; exit 2;;
+  precision)
+    for t in ${tasks//,/ }; do for p in default highest; do
+      jobs+=("mmpo-$t-precision-$p|algo=mmpo env=$t eps=0.015 matmul_precision=$p workers=1"); done; done;;
+  *) echo "mode $mode: valid choices: grid, variants, integrator, integrator_ab, num_envs, ramp_idle, env_start, precision" >&2; exit 2;;
 esac
 mkdir -p "$runs"
 export XLA_PYTHON_CLIENT_MEM_FRACTION=$(python3 -c "print(f'{0.9 / ${#jobs[@]}:.3f}')")
