@@ -46,8 +46,9 @@ GENERAL_KEYS = {
     "workers": "auto (default) or a count: the task x group programs run side by side as worker processes "
                "on one GPU (through an MPS daemon where one can be started), each with 0.9/N of its memory "
                "and one device, into one run directory and report; auto: one per program on a host with "
-               "one GPU (at most 8), else 1 (CPU: 1, one process as ever); N > 1 needs devices=1 or all "
-               "and distributed off",
+               "one GPU (at most 8), else 1 (CPU: 1, one process as ever); with more workers than programs "
+               "the longest program's runs are split into blocks, one worker each; N > 1 needs devices=1 "
+               "or all and distributed off",
     "tensorboard": "on (default) or off: TensorBoard event files under <out>/tensorboard/, one run per grid point x seed, "
                    "written as each chunk finishes (tensorboard --logdir runs/)",
     "compile_cache": "auto (default), off or a folder: JAX's persistent compilation cache, so a rerun, a resume or "
