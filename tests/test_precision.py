@@ -36,6 +36,7 @@ def test_every_matrix_product_of_the_programs_takes_the_choice(choice, expected)
     assert _precisions(jax.jit(evaluate).lower(state, key)) == expected
 
 
+@pytest.mark.slow
 def test_the_physics_and_the_random_baseline_take_the_choice():
     """MJX's own matrix products (Hopper: mass matrix, constraint Jacobians) under the wrapper, and
     the random-action baseline's program (physics only)."""
@@ -49,6 +50,7 @@ def test_the_physics_and_the_random_baseline_take_the_choice():
         assert _precisions(jax.jit(make_random_baseline(static, env)).lower(key)) == expected
 
 
+@pytest.mark.slow
 def test_on_a_cpu_highest_trains_as_the_default():
     """XLA's CPU computes float32 products in float32 at either setting: the same numbers."""
     hp = config.default_hparams("mmpo")
