@@ -21,14 +21,20 @@ def test_first_signal_asks_second_stops_at_once():
 
 
 def test_deferred_installs_and_restores_handlers():
-    before = {s: signal.getsignal(s) for s in (signal.SIGINT, signal.SIGTERM)}
-    req = interrupts.StopRequest(lambda _: None)
-    with interrupts.deferred(req):
-        assert signal.getsignal(signal.SIGINT) == req.handler
-        assert signal.getsignal(signal.SIGTERM) == req.handler
-        signal.raise_signal(signal.SIGINT)  # delivered to the request: no KeyboardInterrupt here
-        assert req.reason == "SIGINT"
-    assert {s: signal.getsignal(s) for s in before} == before
+    # Python's own SIGINT handler, whatever this process inherited (a job started in the background
+    # by a shell without job control inherits SIGINT ignored, which `deferred` rightly leaves alone)
+    inherited = signal.signal(signal.SIGINT, signal.default_int_handler)
+    try:
+        before = {s: signal.getsignal(s) for s in (signal.SIGINT, signal.SIGTERM)}
+        req = interrupts.StopRequest(lambda _: None)
+        with interrupts.deferred(req):
+            assert signal.getsignal(signal.SIGINT) == req.handler
+            assert signal.getsignal(signal.SIGTERM) == req.handler
+            signal.raise_signal(signal.SIGINT)  # delivered to the request: no KeyboardInterrupt here
+            assert req.reason == "SIGINT"
+        assert {s: signal.getsignal(s) for s in before} == before
+    finally:
+        signal.signal(signal.SIGINT, inherited)
 
 
 def test_an_ignored_signal_stays_ignored():
