@@ -78,15 +78,19 @@ def longest_first(spec: SweepSpec, todo: list[tuple[str, str]]) -> list[tuple[st
     return sorted(todo, key=lambda piece: -piece_cost(spec, piece))  # sorted is stable: ties keep their order
 
 
+def _group(spec: SweepSpec, name: str):
+    return next(g for g in spec.groups if g.name == name)
+
+
 def piece_cost(spec: SweepSpec, piece: tuple[str, str]) -> float:
     """A piece's training time in TASK_WEIGHT units: task weight x sequential env steps per run."""
     task, group = piece
-    st = spec.static_config(next(g for g in spec.groups if g.name == group), task)
+    st = spec.static_config(_group(spec, group), task)
     return TASK_WEIGHT.get(task, 0.1) * st.total_steps / st.num_envs
 
 
 def _runs(spec: SweepSpec, group: str) -> int:
-    return len(next(g for g in spec.groups if g.name == group).points) * len(spec.seeds)
+    return len(_group(spec, group).points) * len(spec.seeds)
 
 
 def plan_blocks(spec: SweepSpec, todo: list[tuple[str, str]], slots: int) -> dict[tuple[str, str], int]:
@@ -371,9 +375,8 @@ def run(spec: SweepSpec, count: int, environ=os.environ) -> int:
         return 130
     if failed:
         return 2 if any(rc == 2 for _, rc, _ in failed) else 1
-    groups = {g.name: g for g in spec.groups}
     for (task, group), k in split.items():
-        if k > 1 and runner.merge_piece(spec, task, groups[group], k, progress):
+        if k > 1 and runner.merge_piece(spec, task, _group(spec, group), k, progress):
             print(f"error: piece {task}/{group}: block parts missing after its workers ended; rerun the "
                   f"same command to run them", file=sys.stderr)
             return 1

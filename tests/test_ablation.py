@@ -66,23 +66,15 @@ def test_contacts_is_a_factor_of_its_own_and_held_at_brax_elsewhere():
     assert ablation.ALTERNATIVES["contacts"] == ("brax", "gym")
 
 
-def test_action_space_is_a_factor_with_unit_as_the_library_default():
-    rng = np.random.default_rng(5)
-    arms = [arm("a", {"lr_decay": 1.0, "action_space": u}, rng.normal(100, 2, 24)) for u in ("unit", "gym")]
-    r = ablation.compare(arms, {"a": 0.0}, "action_space", "unit", "gym", {"lr_decay": 1.0})
-    assert r["choice"] == "unit" and r["cells"][0]["n_a"] == 24 and r["cells"][0]["n_b"] == 24
-    assert ablation.library_defaults()["action_space"] == "unit"
-    assert ablation.ALTERNATIVES["action_space"] == ("unit", "gym") and "action_space" in ablation.FACTORS
-
-
-def test_matmul_precision_is_a_factor_with_default_as_the_library_default():
-    rng = np.random.default_rng(6)
-    arms = [arm("a", {"lr_decay": 1.0, "matmul_precision": p}, rng.normal(100, 2, 24)) for p in ("default", "highest")]
-    r = ablation.compare(arms, {"a": 0.0}, "matmul_precision", "default", "highest", {"lr_decay": 1.0})
-    assert r["choice"] == "default" and r["cells"][0]["n_a"] == 24 and r["cells"][0]["n_b"] == 24
-    assert ablation.library_defaults()["matmul_precision"] == "default"
-    assert ablation.ALTERNATIVES["matmul_precision"] == ("default", "highest")
-    assert "matmul_precision" in ablation.FACTORS
+@pytest.mark.parametrize("factor,default,other,seed", [("action_space", "unit", "gym", 5),
+                                                       ("matmul_precision", "default", "highest", 6)])
+def test_a_factor_of_its_own_keeps_the_library_default_on_noise(factor, default, other, seed):
+    rng = np.random.default_rng(seed)
+    arms = [arm("a", {"lr_decay": 1.0, factor: level}, rng.normal(100, 2, 24)) for level in (default, other)]
+    r = ablation.compare(arms, {"a": 0.0}, factor, default, other, {"lr_decay": 1.0})
+    assert r["choice"] == default and r["cells"][0]["n_a"] == 24 and r["cells"][0]["n_b"] == 24
+    assert ablation.library_defaults()[factor] == default
+    assert ablation.ALTERNATIVES[factor] == (default, other) and factor in ablation.FACTORS
 
 
 def test_thesis_table_marks_tasks_without_a_thesis_number():
