@@ -13,7 +13,8 @@ curves (metrics.npz) give scores without KL statistics; an arm split over severa
 sets) is pooled.
 
 Each run directory is a sweep of one task (`results/ablation/run.sh` makes them). An *arm* is one
-setting of the factors `lr_decay` and the 0/1 selectors (`kl_direction`, `ramp_idle`, `env_start`: grid points of a sweep), `data`, `mean_output`,
+setting of the factors `lr_decay` and the 0/1 selectors (`kl_direction`, `ramp_idle`, `env_start`, `timeout`:
+grid points of a sweep), `data`, `mean_output`,
 `integrator`, `contacts` and `action_space` (static keys of a sweep); a *cell* is one task x base configuration (MMPO eps=0.015, MMPO+Ent
 eps=0.02 beta=-0.003, f-PPO alpha=-1). For a factor with the default level a and the alternative b,
 each cell compares the sampled-action final returns of all seeds with b against all seeds with a, the

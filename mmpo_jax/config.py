@@ -229,6 +229,10 @@ class Hyperparams:
       environment i starts its first episode as if u_i ~ U{0, ..., episode_length - 1} steps had
       passed (its first time limit comes u_i steps early), which spreads the batch over the episode.
       A first episode cut short this way is not logged as an episode return.
+    timeout: what GAE does at an episode's time limit, a 0/1 selector (every algorithm): 0 =
+      "bootstrap", delta bootstraps V of the true final state (the limit is not part of the task);
+      1 = "terminal", it bootstraps 0 as at a termination, as OpenAI baselines' ppo1 and trpo_mpi did
+      (gym's TimeLimit reported done, and their GAE cut the return there).
     """
 
     eps: Any = 0.015
@@ -250,6 +254,7 @@ class Hyperparams:
     kl_direction: Any = 0.0
     ramp_idle: Any = 0.0
     env_start: Any = 0.0
+    timeout: Any = 0.0
 
     def to_dict(self) -> dict[str, float]:
         return {f.name: float(getattr(self, f.name)) for f in dataclasses.fields(self)}
@@ -396,15 +401,16 @@ _HP_RANGES: dict[str, tuple[Any, str]] = {
     "kl_direction": (lambda v: v in (0.0, 1.0), "kl_direction = new_old (0) or old_new (1)"),
     "ramp_idle": (lambda v: v in (0.0, 1.0), "ramp_idle = step (0) or skip (1)"),
     "env_start": (lambda v: v in (0.0, 1.0), "env_start = sync (0) or staggered (1)"),
+    "timeout": (lambda v: v in (0.0, 1.0), "timeout = bootstrap (0) or terminal (1)"),
 }
 
 # Traced 0/1 selectors: the names the CLI and the labels use for their values 0 and 1.
 SELECTORS: dict[str, tuple[str, str]] = {"kl_direction": ("new_old", "old_new"), "ramp_idle": ("step", "skip"),
-                                         "env_start": ("sync", "staggered")}
+                                         "env_start": ("sync", "staggered"), "timeout": ("bootstrap", "terminal")}
 
 # Hyperparameters added after runs were made without them, with the value those runs had: a grid
 # point's identity (config.json, checkpoints) leaves them out at that value, so those runs resume.
-ADDED_HPARAMS = {"ramp_idle": 0.0, "env_start": 0.0}
+ADDED_HPARAMS = {"ramp_idle": 0.0, "env_start": 0.0, "timeout": 0.0}
 
 
 def point_identity(point: dict[str, Any]) -> dict[str, Any]:

@@ -29,16 +29,17 @@ def gae_step(carry, xs):
     return (adv, gamma_lam), adv
 
 
-def gae_inputs(rewards, values, next_values, terminations, truncations, gamma, lam):
+def gae_inputs(rewards, values, next_values, terminations, truncations, gamma, lam, timeout=0.0):
     """The reverse scan's initial carry and inputs: ((0 [N], gamma lam), (delta [T, N], done [T, N]))
     with ``delta_t = r_t + gamma (1 - term_t) V(s_{t+1}) - V(s_t)`` and ``done_t = term_t or trunc_t``;
-    shapes and dtypes as `generalized_advantage_estimation`."""
+    shapes and dtypes as `generalized_advantage_estimation`. With ``timeout`` 1 a truncation counts as
+    a termination in delta too (``term_t := term_t or trunc_t``)."""
     chex.assert_rank(rewards, 2)
     chex.assert_equal_shape([rewards, values, next_values, terminations, truncations])
     dtype = jnp.result_type(rewards, values, next_values, float)
-    term = jnp.asarray(terminations).astype(dtype)
-    done = jnp.logical_or(jnp.asarray(terminations).astype(bool),
-                          jnp.asarray(truncations).astype(bool)).astype(dtype)
+    trunc = jnp.asarray(truncations).astype(dtype)
+    term = jnp.maximum(jnp.asarray(terminations).astype(dtype), jnp.asarray(timeout, dtype) * trunc)
+    done = jnp.maximum(jnp.asarray(terminations).astype(dtype), trunc)
     gamma = jnp.asarray(gamma, dtype)
     deltas = rewards + gamma * (1.0 - term) * next_values - values
     init = (jnp.zeros(rewards.shape[1:], dtype), gamma * jnp.asarray(lam, dtype))
@@ -46,7 +47,7 @@ def gae_inputs(rewards, values, next_values, terminations, truncations, gamma, l
 
 
 def generalized_advantage_estimation(rewards, values, next_values, terminations, truncations,
-                                     gamma, lam) -> chex.Array:
+                                     gamma, lam, timeout=0.0) -> chex.Array:
     """GAE advantages, [T, N] -> [T, N].
 
     ``delta_t = r_t + gamma (1 - term_t) V(s_{t+1}) - V(s_t)`` and
@@ -54,23 +55,26 @@ def generalized_advantage_estimation(rewards, values, next_values, terminations,
     termination bootstraps 0, a time-limit truncation bootstraps ``next_values[t]`` (V of the true
     final state), and in both cases nothing is carried over from the next episode. ``A`` after the
     last step is 0 (the last step bootstraps through ``next_values[T-1]`` in delta).
+    ``timeout`` 1 (traced 0/1, `Hyperparams.timeout`) bootstraps 0 at a truncation too, as OpenAI
+    baselines' ppo1 and trpo_mpi did with gym's time limit.
 
     Args:
         rewards, values, next_values: float [T, N].
         terminations, truncations: bool or {0, 1} float [T, N].
         gamma, lam: scalars (may be traced).
+        timeout: 0 (bootstrap V at a time limit) or 1 (a time limit is terminal); may be traced.
     Returns:
         advantages [T, N] (float dtype of ``rewards``): a reverse `lax.scan` of `gae_step` over
         `gae_inputs`.
     """
-    init, xs = gae_inputs(rewards, values, next_values, terminations, truncations, gamma, lam)
+    init, xs = gae_inputs(rewards, values, next_values, terminations, truncations, gamma, lam, timeout)
     _, adv = jax.lax.scan(gae_step, init, xs, reverse=True)
     return adv
 
 
 def gae_advantages_and_returns(rewards, values, next_values, terminations, truncations,
-                               gamma, lam) -> GAEOutput:
+                               gamma, lam, timeout=0.0) -> GAEOutput:
     """``generalized_advantage_estimation`` plus the returns ``R_t = A_t + V(s_t)`` (Eq. 3.8 target)."""
     adv = generalized_advantage_estimation(rewards, values, next_values, terminations, truncations,
-                                           gamma, lam)
+                                           gamma, lam, timeout)
     return GAEOutput(advantages=adv, returns=adv + values)

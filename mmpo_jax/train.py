@@ -75,7 +75,7 @@ def make_batch(nets: Networks, algo: base.AlgoState, traj: rollout.Transition, h
     values = nets.value(algo.value, traj.obs)
     next_values = nets.value(algo.value, traj.next_obs)
     init, xs = gae.gae_inputs(traj.scaled_reward, values, next_values, traj.terminated, traj.truncated,
-                              hp.gamma, hp.lam)
+                              hp.gamma, hp.lam, hp.timeout)
     _, adv = jax.lax.scan(device_loops.on_device(zero, gae.gae_step, inputs=False), init, xs, reverse=True)
     obs = _flat(traj.obs)
     mean_old, log_std_old = nets.policy(algo.policy, obs)

@@ -7,7 +7,7 @@ from experiments import ablation
 
 
 def arm(task, factor_levels, scores, base="MMPO (eps=0.015)"):
-    levels = {"lr_decay": 0.0, "kl_direction": 0.0, "ramp_idle": 0.0, "env_start": 0.0, "data": "vecnormalize", "mean_output": "linear", "integrator": "euler",
+    levels = {"lr_decay": 0.0, "kl_direction": 0.0, "ramp_idle": 0.0, "env_start": 0.0, "timeout": 0.0, "data": "vecnormalize", "mean_output": "linear", "integrator": "euler",
               "contacts": "brax", "action_space": "unit", "matmul_precision": "default",
               **factor_levels}
     return {"task": task, "algo": "mmpo", "base": base, "scores": np.asarray(scores, float), **levels}

@@ -124,3 +124,32 @@ def test_shape_mismatch_raises():
     with pytest.raises(AssertionError, match="rank"):
         generalized_advantage_estimation(jnp.zeros(5), jnp.zeros(5), jnp.zeros(5), jnp.zeros(5),
                                          jnp.zeros(5), 0.99, 0.95)
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_terminal_timeout_is_the_loop_with_every_truncation_a_termination(seed):
+    """timeout=1 (ppo1's handling of gym's time limit) bootstraps 0 at a truncation; timeout=0 keeps
+    V of the true final state; the two differ only on steps whose episode fragment ends in a truncation."""
+    r, v, nv, term, trunc = _random_batch(seed)
+    args = [jnp.asarray(x, jnp.float32) for x in (r, v, nv)] + [term, trunc]
+    terminal = jax.jit(generalized_advantage_estimation)(*args, 0.99, 0.95, 1.0)
+    np.testing.assert_allclose(terminal, reference_gae(r, v, nv, term | trunc, np.zeros_like(trunc), 0.99, 0.95),
+                               rtol=1e-4, atol=1e-4)
+    bootstrap = jax.jit(generalized_advantage_estimation)(*args, 0.99, 0.95, 0.0)
+    np.testing.assert_allclose(bootstrap, generalized_advantage_estimation(*args, 0.99, 0.95), rtol=0, atol=0)
+    same = np.isclose(np.asarray(terminal), np.asarray(bootstrap), rtol=0, atol=1e-6)
+    for j in range(r.shape[1]):  # a step's fragment ends at its episode's next end (or the batch's)
+        ends = np.flatnonzero(term[:, j] | trunc[:, j])
+        for t in range(r.shape[0]):
+            nxt = ends[ends >= t]
+            assert same[t, j] == (not (nxt.size and trunc[nxt[0], j]))
+
+
+def test_timeout_is_traced_one_program_runs_both():
+    r, v, nv, term, trunc = _random_batch(2, t_len=13, n=3)
+    args = [jnp.asarray(x, jnp.float32) for x in (r, v, nv)] + [term, trunc]
+    both = jax.jit(jax.vmap(generalized_advantage_estimation, in_axes=(None,) * 7 + (0,)))(
+        *args, 0.99, 0.95, jnp.array([0.0, 1.0]))
+    np.testing.assert_allclose(both[0], generalized_advantage_estimation(*args, 0.99, 0.95, 0.0), atol=1e-6)
+    np.testing.assert_allclose(both[1], generalized_advantage_estimation(*args, 0.99, 0.95, 1.0), atol=1e-6)
+    assert not np.allclose(both[0], both[1])

@@ -20,7 +20,7 @@ from mmpo_jax.networks import Networks, gaussian_log_prob
 
 # The hyperparameters f-PPO reads (the CLI rejects the others) and the defaults that differ from
 # `config.StaticConfig` / `config.Hyperparams` (Table A.2).
-HPARAMS = ("alpha", "beta_f", "lr", "lr_value", "lr_decay", "gamma", "lam", "env_start")
+HPARAMS = ("alpha", "beta_f", "lr", "lr_value", "lr_decay", "gamma", "lam", "env_start", "timeout")
 STATIC_DEFAULTS = dict(steps_per_iter=2048, epochs=10, minibatch_size=128)
 HPARAM_DEFAULTS = dict(lr=3e-4, lr_value=3e-4, gamma=0.99, lam=0.95, beta_f=2.0, lr_decay=1.0)
 

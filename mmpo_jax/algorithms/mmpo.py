@@ -32,7 +32,8 @@ from mmpo_jax.networks import Networks, gaussian_log_prob
 
 # The hyperparameters MMPO and MMPO+Ent read (the CLI rejects the others) and the defaults that
 # differ from `config.StaticConfig` / `config.Hyperparams` (Table A.1).
-HPARAMS = ("eps", "beta", "lr", "lr_value", "lr_decay", "kl_direction", "ramp_idle", "gamma", "lam", "env_start")
+HPARAMS = ("eps", "beta", "lr", "lr_value", "lr_decay", "kl_direction", "ramp_idle", "gamma", "lam", "env_start",
+           "timeout")
 STATIC_DEFAULTS = dict(steps_per_iter=2048, epochs=10, minibatch_size=64)
 HPARAM_DEFAULTS = dict(lr=3e-4, lr_value=3e-4, gamma=0.99, lam=0.95, lr_decay=1.0, kl_direction=0.0,
                        ramp_idle=0.0)

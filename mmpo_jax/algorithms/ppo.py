@@ -28,10 +28,10 @@ from mmpo_jax.networks import Networks, gaussian_log_prob
 
 # The hyperparameters each variant reads (the CLI rejects the others) and the defaults that differ
 # from `config.StaticConfig` / `config.Hyperparams` (baselines ppo2's mujoco settings: 32 minibatches).
-HPARAMS = ("lr", "clip", "gamma", "lam", "value_coef", "max_grad_norm", "env_start")
+HPARAMS = ("lr", "clip", "gamma", "lam", "value_coef", "max_grad_norm", "env_start", "timeout")
 STATIC_DEFAULTS = dict(steps_per_iter=2048, epochs=10, minibatch_size=64, anneal=True)
 HPARAM_DEFAULTS = dict(lr=3e-4, gamma=0.99, lam=0.95, clip=0.2, value_coef=0.5, max_grad_norm=0.5)
-KL_HPARAMS = ("lr", "kl_target", "beta_kl", "gamma", "lam", "value_coef", "max_grad_norm", "env_start")
+KL_HPARAMS = ("lr", "kl_target", "beta_kl", "gamma", "lam", "value_coef", "max_grad_norm", "env_start", "timeout")
 KL_STATIC_DEFAULTS = dict(steps_per_iter=2048, epochs=10, minibatch_size=64, anneal=False)
 KL_HPARAM_DEFAULTS = dict(lr=3e-4, gamma=0.99, lam=0.95, kl_target=0.01, beta_kl=1.0, value_coef=0.5,
                           max_grad_norm=0.5)

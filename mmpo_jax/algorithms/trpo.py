@@ -24,7 +24,7 @@ from mmpo_jax.networks import Networks, gaussian_log_prob
 
 # The hyperparameters TRPO reads (the CLI rejects the others) and the defaults that differ from
 # `config.StaticConfig` / `config.Hyperparams` (baselines trpo_mpi).
-HPARAMS = ("delta", "alpha", "damping", "lr_value", "gamma", "lam", "env_start")
+HPARAMS = ("delta", "alpha", "damping", "lr_value", "gamma", "lam", "env_start", "timeout")
 STATIC_DEFAULTS = dict(steps_per_iter=1024, epochs=1, minibatch_size=1024, value_epochs=5, value_minibatch=64)
 HPARAM_DEFAULTS = dict(lr_value=1e-3, gamma=0.99, lam=0.98, delta=0.01, damping=0.1)
 
