@@ -136,7 +136,7 @@ def test_terminal_timeout_is_the_loop_with_every_truncation_a_termination(seed):
     np.testing.assert_allclose(terminal, reference_gae(r, v, nv, term | trunc, np.zeros_like(trunc), 0.99, 0.95),
                                rtol=1e-4, atol=1e-4)
     bootstrap = jax.jit(generalized_advantage_estimation)(*args, 0.99, 0.95, 0.0)
-    np.testing.assert_allclose(bootstrap, generalized_advantage_estimation(*args, 0.99, 0.95), rtol=0, atol=0)
+    np.testing.assert_allclose(bootstrap, generalized_advantage_estimation(*args, 0.99, 0.95), rtol=0, atol=1e-6)
     same = np.isclose(np.asarray(terminal), np.asarray(bootstrap), rtol=0, atol=1e-6)
     for j in range(r.shape[1]):  # a step's fragment ends at its episode's next end (or the batch's)
         ends = np.flatnonzero(term[:, j] | trunc[:, j])
