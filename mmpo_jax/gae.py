@@ -37,9 +37,9 @@ def gae_inputs(rewards, values, next_values, terminations, truncations, gamma, l
     chex.assert_rank(rewards, 2)
     chex.assert_equal_shape([rewards, values, next_values, terminations, truncations])
     dtype = jnp.result_type(rewards, values, next_values, float)
-    trunc = jnp.asarray(truncations).astype(dtype)
-    term = jnp.maximum(jnp.asarray(terminations).astype(dtype), jnp.asarray(timeout, dtype) * trunc)
-    done = jnp.maximum(jnp.asarray(terminations).astype(dtype), trunc)
+    term, trunc = jnp.asarray(terminations).astype(dtype), jnp.asarray(truncations).astype(dtype)
+    done = jnp.maximum(term, trunc)
+    term = jnp.maximum(term, jnp.asarray(timeout, dtype) * trunc)  # timeout 1: a time limit ends the return
     gamma = jnp.asarray(gamma, dtype)
     deltas = rewards + gamma * (1.0 - term) * next_values - values
     init = (jnp.zeros(rewards.shape[1:], dtype), gamma * jnp.asarray(lam, dtype))

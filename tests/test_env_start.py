@@ -63,15 +63,18 @@ def test_a_staggered_first_episode_ends_early_and_unlogged_later_ones_are_logged
         assert ret[ends[0], i] == (0.0 if u[i] else pytest.approx(reward[:50, i].sum(), rel=1e-5))
 
 
-def test_selector_parses_by_name_for_every_algorithm_and_earlier_runs_keep_their_identity():
-    spec = sweep.parse(["env=point_mass", "env_start=sync,staggered", "out=/tmp/unused-dir"])
+@pytest.mark.parametrize("name,bad", [("env_start", "random"), ("timeout", "never")])
+def test_selector_parses_by_name_for_every_algorithm_and_earlier_runs_keep_their_identity(name, bad):
+    """The selectors every algorithm reads (`env_start`; `timeout`, tests/test_timeout.py)."""
+    zero, one = config.SELECTORS[name]
+    spec = sweep.parse(["env=point_mass", f"{name}={zero},{one}", "out=/tmp/unused-dir"])
     g = spec.groups[0]
-    assert [p["env_start"] for p in g.points] == [0.0, 1.0] and "env_start=staggered" in g.labels[1]
-    assert "env_start" not in hp_to_json(g.points[0]) and hp_to_json(g.points[1])["env_start"] == 1.0
+    assert [p[name] for p in g.points] == [0.0, 1.0] and f"{name}={one}" in g.labels[1]
+    assert name not in hp_to_json(g.points[0]) and hp_to_json(g.points[1])[name] == 1.0
     for algo in config.ALGOS:
-        assert "env_start" in config.ALGO_HPARAMS[algo] and config.default_hparams(algo).env_start == 0.0
-    with pytest.raises(sweep.UsageError, match="valid choices: sync, staggered"):
-        sweep.parse(["env_start=random"])
+        assert name in config.ALGO_HPARAMS[algo] and getattr(config.default_hparams(algo), name) == 0.0
+    with pytest.raises(sweep.UsageError, match=f"valid choices: {zero}, {one}"):
+        sweep.parse([f"{name}={bad}"])
 
 
 @pytest.mark.slow

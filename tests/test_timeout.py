@@ -1,15 +1,14 @@
 """`timeout`: what GAE does at an episode's time limit. "bootstrap" (0, the default) bootstraps V of
 the true final state; "terminal" (1) bootstraps 0, as OpenAI baselines' ppo1 and trpo_mpi did with
 gym's time limit. The selector moves the advantages and value targets of the steps whose episode
-ends at a time limit and nothing else, and both levels run in one compiled program."""
+ends at a time limit and nothing else, and both levels run in one compiled program. Its CLI parsing:
+tests/test_env_start.py (the selectors every algorithm reads)."""
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from experiments import sweep
-from experiments.spec import hp_to_json
 from mmpo_jax import config
 from mmpo_jax.train import make_trainer
 
@@ -44,13 +43,3 @@ def test_terminal_moves_only_the_advantages_of_fragments_ending_at_a_time_limit(
     np.testing.assert_array_equal(moved, ends_in_limit.reshape(-1))
     np.testing.assert_allclose(term.returns - term.advantage, boot.returns - boot.advantage, atol=1e-5)
 
-
-def test_selector_parses_by_name_for_every_algorithm_and_earlier_runs_keep_their_identity():
-    spec = sweep.parse(["env=point_mass", "timeout=bootstrap,terminal", "out=/tmp/unused-dir"])
-    g = spec.groups[0]
-    assert [p["timeout"] for p in g.points] == [0.0, 1.0] and "timeout=terminal" in g.labels[1]
-    assert "timeout" not in hp_to_json(g.points[0]) and hp_to_json(g.points[1])["timeout"] == 1.0
-    for algo in config.ALGOS:
-        assert "timeout" in config.ALGO_HPARAMS[algo] and config.default_hparams(algo).timeout == 0.0
-    with pytest.raises(sweep.UsageError, match="valid choices: bootstrap, terminal"):
-        sweep.parse(["timeout=never"])
