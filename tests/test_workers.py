@@ -103,6 +103,8 @@ def test_the_longest_piece_is_split_into_blocks_while_it_alone_sets_the_length()
     assert workers.plan_blocks(spec, all_, 7) == dict.fromkeys(all_, 1)
     nine = workers.plan_blocks(spec, all_, 9)
     assert nine[("halfcheetah", "mmpo")] == nine[("walker2d", "mmpo")] == 2 and sum(nine.values()) == 9
+    ten = workers.plan_blocks(spec, all_, 10)
+    assert (ten[("halfcheetah", "mmpo")], ten[("walker2d", "mmpo")], sum(ten.values())) == (3, 2, 10)
     tiny = sweep.parse(TINY)
     assert workers.plan_blocks(tiny, workers.pieces(tiny), 8) == dict.fromkeys(workers.pieces(tiny), 1)
     one = [("halfcheetah", "mmpo")]
